@@ -1,0 +1,26 @@
+"""ultmodel_jax: a differentiable, batched simulator of the ULT-model hopper.
+
+Importing the package enables float64 in JAX (`jax_enable_x64`): the model is
+integrated at the paper's tolerances (rtol 1e-9, atol 1e-10), which float32 cannot hold.
+"""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from . import controller as controller  # noqa: E402
+from . import dynamics as dynamics  # noqa: E402
+from .dynamics import STATE_NAMES as STATE_NAMES  # noqa: E402
+from .params import Params as Params  # noqa: E402
+from .params import Setpoints as Setpoints  # noqa: E402
+from .params import Thresholds as Thresholds  # noqa: E402
+from .params import with_values as with_values  # noqa: E402
+from .results import Result as Result  # noqa: E402
+from .simulation import Simulation as Simulation  # noqa: E402
+from .simulation import dense_trajectory as dense_trajectory  # noqa: E402
+from .simulation import simulate as simulate  # noqa: E402
+from .solver import SolverOptions as SolverOptions  # noqa: E402
+from .starts import PAPER_STATES as PAPER_STATES  # noqa: E402
+from .starts import start_state as start_state  # noqa: E402
+
+__version__ = "0.1.0"

@@ -1,0 +1,133 @@
+"""Geometry, forces and equations of motion (spec sections 2-3).
+
+State order (spec section 1): `x = [x_c, y_c, x_f, y_f, theta, xd_c, yd_c, xd_f, yd_f,
+thetad]`; `theta` is the trunk inclination from the vertical, positive = forward lean.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .params import Params
+
+STATE_NAMES = ("x_c", "y_c", "x_f", "y_f", "theta", "xd_c", "yd_c", "xd_f", "yd_f",
+               "thetad")
+
+
+def cross(a, b):
+    """Planar cross product $a \\times b = a_x b_y - a_y b_x$."""
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def trunk_axis(theta):
+    """Unit trunk axis (hip to CoM) $e = (\\sin\\theta, \\cos\\theta)$."""
+    return jnp.stack([jnp.sin(theta), jnp.cos(theta)])
+
+
+def hip(x, params: Params):
+    """Hip position $r_h = r_c - d\\,e$."""
+    return x[0:2] - params.d * trunk_axis(x[4])
+
+
+def hip_velocity(x, params: Params):
+    """$\\dot r_h = \\dot r_c - d\\,\\dot\\theta\\,(\\cos\\theta, -\\sin\\theta)$."""
+    th, thd = x[4], x[9]
+    return x[5:7] - params.d * thd * jnp.stack([jnp.cos(th), -jnp.sin(th)])
+
+
+def leg_vector(x, params: Params):
+    """Leg vector from foot to hip, $r_l = r_c + r_d - r_f$ (spec deviation 1)."""
+    return hip(x, params) - x[2:4]
+
+
+def leg_rate(x, params: Params):
+    """$\\dot r_l = \\dot r_h - \\dot r_f$."""
+    return hip_velocity(x, params) - x[7:9]
+
+
+def leg_length(x, params: Params):
+    return jnp.linalg.norm(leg_vector(x, params))
+
+
+def leg_angle(x, params: Params):
+    """Angle of attack $\\varphi = \\operatorname{atan2}(r_{l,y}, -r_{l,x})$."""
+    r = leg_vector(x, params)
+    return jnp.arctan2(r[1], -r[0])
+
+
+def leg_angle_rate(x, params: Params):
+    """$\\dot\\varphi = (r_{l,y}\\dot r_{l,x} - r_{l,x}\\dot r_{l,y}) / l^2$."""
+    r = leg_vector(x, params)
+    rd = leg_rate(x, params)
+    return (r[1] * rd[0] - r[0] * rd[1]) / (r[0] ** 2 + r[1] ** 2)
+
+
+def vpp_vector(x, params: Params):
+    """Foot to VPP: $r_c + d_{VPP} R(\\delta) e - r_f$."""
+    th = x[4] + params.delta  # R(delta) e, delta measured like theta (clockwise)
+    return x[0:2] + params.d_vpp * trunk_axis(th) - x[2:4]
+
+
+def spring_force(x, params: Params, xi, stance):
+    """Leg force on the trunk (at the hip), $F = k((l_0+\\xi)/l - 1)\\,r_l$.
+
+    In flight the optional damper adds $-b_{leg}\\,\\dot l\\,r_l/l$ (spec section 4).
+    """
+    r = leg_vector(x, params)
+    l = jnp.linalg.norm(r)
+    f = params.k * ((params.l0 + xi) / l - 1.0)
+    ldot = jnp.dot(r, leg_rate(x, params)) / l
+    damper = jnp.where(stance, 0.0, params.b_leg * ldot / l)
+    return (f - damper) * r
+
+
+def torque_force(x, params: Params, tau):
+    """Force of the hip torque on the foot, $F_\\tau = (\\tau/l^2)(-r_{l,y}, r_{l,x})$."""
+    r = leg_vector(x, params)
+    return tau / (r[0] ** 2 + r[1] ** 2) * jnp.stack([-r[1], r[0]])
+
+
+def equations_of_motion(x, params: Params, tau, xi, stance):
+    """$\\dot x$ for given controls $(\\tau, \\xi)$ (spec section 3).
+
+    - trunk: $m_c \\ddot r_c = F - F_\\tau + m_c g$
+    - foot, flight: $m_f \\ddot r_f = -F + F_\\tau + m_f g$; stance: $\\dot r_f = 0$
+    - rotation: $J\\ddot\\theta = -(r_d \\times (F - F_\\tau) + \\tau)$
+    """
+    F = spring_force(x, params, xi, stance)
+    Ft = torque_force(x, params, tau)
+    grav = jnp.stack([jnp.zeros_like(params.g), -params.g])
+    acc_c = (F - Ft) / params.m_c + grav
+    acc_f = jnp.where(stance, 0.0, (-F + Ft) / params.m_f + grav)
+    vel_f = jnp.where(stance, 0.0, x[7:9])
+    r_d = -params.d * trunk_axis(x[4])
+    thdd = -(cross(r_d, F - Ft) + tau) / params.J
+    return jnp.concatenate([x[5:7], vel_f, x[9:10], acc_c, acc_f, thdd[None]])
+
+
+def trunk_force(x, params: Params, tau, xi, stance):
+    """Total non-gravitational force on the trunk, $F - F_\\tau$."""
+    return spring_force(x, params, xi, stance) - torque_force(x, params, tau)
+
+
+def energy(x, params: Params, xi=0.0):
+    """Kinetic + leg-spring + gravitational energy (foot included)."""
+    l = leg_length(x, params)
+    ke = 0.5 * params.m_c * (x[5] ** 2 + x[6] ** 2)
+    ke += 0.5 * params.m_f * (x[7] ** 2 + x[8] ** 2) + 0.5 * params.J * x[9] ** 2
+    pe = 0.5 * params.k * (l - params.l0 - xi) ** 2
+    pe += params.g * (params.m_c * x[1] + params.m_f * x[3])
+    return ke + pe
+
+
+def linear_momentum(x, params: Params):
+    return params.m_c * x[5:7] + params.m_f * x[7:9]
+
+
+def angular_momentum(x, params: Params):
+    """Total angular momentum about the origin, counter-clockwise positive.
+
+    The trunk spins counter-clockwise at $-\\dot\\theta$ (theta is clockwise).
+    """
+    return (params.m_c * cross(x[0:2], x[5:7]) + params.m_f * cross(x[2:4], x[7:9])
+            - params.J * x[9])

@@ -1,0 +1,156 @@
+"""The hybrid gait cycle as a state machine: one call of `advance` = one segment.
+
+Segments end in a transition, each followed by its reset and checks (spec section 5):
+
+- touchdown (flight): plastic impact (foot velocity -> 0), angle-of-attack law
+  $\\varphi_d \\leftarrow \\varphi_0 + K(\\dot x_c^{des} - \\dot x_c)$, phase -> stance;
+  falls: flight shorter than `t_phase_min`, `xd_c < 0`, leg at or beyond `l0`;
+- lift-off (stance): phase -> flight; falls: stance shorter than `t_phase_min`, foot
+  unable to leave the ground;
+- apex (flight): recorded, the flight continues;
+- the state-based falls (trunk low, hip below ground, tilt), the phase time limit and
+  solver failures end the run with their result code.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from . import controller as ctl
+from . import dynamics as dyn
+from . import events as ev
+from .params import Params, Setpoints, Thresholds
+from .results import Result
+from .solver import SolverOptions, solve_segment
+
+# Kinds of a completed transition.
+KIND_NONE, KIND_TOUCHDOWN, KIND_LIFTOFF, KIND_APEX = 0, 1, 2, 3
+
+
+class HybridState(eqx.Module):
+    """Everything the gait cycle carries from one segment to the next."""
+
+    x: jnp.ndarray  # (10,) state, spec section 1 order
+    t: jnp.ndarray  # s, time since the start of the simulation
+    phi_d: jnp.ndarray  # rad, desired angle of attack of the current/next swing
+    stance: jnp.ndarray  # bool, True in stance
+    apex_enabled: jnp.ndarray  # bool, this flight's apex is still ahead
+    t_phase_start: jnp.ndarray  # s, start of the current phase
+    check_min_duration: jnp.ndarray  # bool, False for the initial (partial) flight
+    done: jnp.ndarray  # bool, the run has stopped
+    code: jnp.ndarray  # int32 Result: COMPLETED while running, else why it stopped
+
+
+def flight_start(x, t, phi_d) -> HybridState:
+    """A state in flight at time `t` (e.g. an apex), not right after a lift-off."""
+    x = jnp.asarray(x, jnp.float64)
+    return HybridState(
+        x=x,
+        t=jnp.asarray(t, jnp.float64),
+        phi_d=jnp.asarray(phi_d, jnp.float64),
+        stance=jnp.asarray(False),
+        apex_enabled=x[6] > 0.0,
+        t_phase_start=jnp.asarray(t, jnp.float64),
+        check_min_duration=jnp.asarray(False),
+        done=jnp.asarray(False),
+        code=jnp.asarray(Result.COMPLETED, jnp.int32),
+    )
+
+
+def stance_start(x, t, phi_d) -> HybridState:
+    """A state just after a touchdown impact (foot at rest on the ground)."""
+    x = jnp.asarray(x, jnp.float64)
+    return HybridState(
+        x=x,
+        t=jnp.asarray(t, jnp.float64),
+        phi_d=jnp.asarray(phi_d, jnp.float64),
+        stance=jnp.asarray(True),
+        apex_enabled=jnp.asarray(False),
+        t_phase_start=jnp.asarray(t, jnp.float64),
+        check_min_duration=jnp.asarray(True),
+        done=jnp.asarray(False),
+        code=jnp.asarray(Result.COMPLETED, jnp.int32),
+    )
+
+
+def liftoff_start(x, t, phi_d) -> HybridState:
+    """A state right at lift-off (foot at rest, `l = l0`), entering flight."""
+    hs = flight_start(x, t, phi_d)
+    return eqx.tree_at(lambda h: h.check_min_duration, hs, jnp.asarray(True))
+
+
+def start_check(hs: HybridState, params: Params, thresholds: Thresholds) -> HybridState:
+    """Stop at once (with its code) if the start state already meets a fall condition."""
+    code = ev.fall_code(hs.x, params, thresholds)
+    code = jnp.where((~hs.stance) & (hs.x[3] < 0.0), Result.INVALID_START, code)
+    bad = code != 0
+    return eqx.tree_at(
+        lambda h: (h.done, h.code),
+        hs,
+        (hs.done | bad, jnp.where(bad, code, hs.code).astype(jnp.int32)),
+    )
+
+
+def advance(hs: HybridState, params: Params, setpoints: Setpoints,
+            thresholds: Thresholds, opts: SolverOptions):
+    """Solve one segment and apply its transition.
+
+    Returns `(new_state, kind)` with `kind` one of `KIND_*` (`KIND_NONE` if the run
+    stopped in this segment, or had already stopped: then the state is unchanged).
+    """
+    active = ~hs.done
+    t1 = jnp.where(active, hs.t_phase_start + thresholds.t_phase_max, hs.t)
+    t1 = jnp.maximum(t1, hs.t)
+    seg = solve_segment(hs.x, hs.t, t1, hs.phi_d, hs.stance, hs.apex_enabled, params,
+                        setpoints, thresholds, opts)
+    x, t = seg.x, seg.t
+    dur = t - hs.t_phase_start
+    too_short = hs.check_min_duration & (dur < thresholds.t_phase_min)
+    is_td = seg.event == ev.EV_TOUCHDOWN
+    is_lo = seg.event == ev.EV_LIFTOFF
+    is_ap = seg.event == ev.EV_APEX
+
+    # Why the run stops here (0: it goes on). Later assignments take priority.
+    code = jnp.where(seg.event == ev.EV_NONE,
+                     jnp.where(hs.stance, Result.STANCE_TOO_LONG, Result.FLIGHT_TOO_LONG),
+                     0)
+    code = jnp.where(is_td & (dyn.leg_length(x, params) >= params.l0),
+                     Result.TOUCHDOWN_LEG_EXTENDED, code)
+    code = jnp.where(is_td & (x[5] < 0.0), Result.MOVING_BACKWARDS, code)
+    code = jnp.where(is_td & too_short, Result.FLIGHT_TOO_SHORT, code)
+    code = jnp.where(
+        is_lo & (ev.foot_lift_acceleration(x, params, setpoints, hs.phi_d) <= 0.0),
+        Result.FOOT_STUCK, code)
+    code = jnp.where(is_lo & too_short, Result.STANCE_TOO_SHORT, code)
+    state_fall = ev.fall_code(x, params, thresholds)
+    code = jnp.where(state_fall != 0, state_fall, code)
+    code = jnp.where(seg.event == ev.EV_TRUNK_LOW, Result.TRUNK_LOW, code)
+    code = jnp.where(seg.event == ev.EV_HIP, Result.HIP_BELOW_GROUND, code)
+    code = jnp.where(seg.event == ev.EV_TILT, Result.TRUNK_TILT, code)
+    code = jnp.where(seg.failure != 0, seg.failure, code)
+    code = jnp.asarray(code, jnp.int32)
+    stopped = code != 0
+
+    kind = jnp.where(is_td, KIND_TOUCHDOWN,
+                     jnp.where(is_lo, KIND_LIFTOFF, jnp.where(is_ap, KIND_APEX, KIND_NONE)))
+    kind = jnp.where(stopped | ~active, KIND_NONE, kind)
+
+    x_new = jnp.where(kind == KIND_TOUCHDOWN, ev.touchdown_reset(x), x)
+    phi_new = jnp.where(kind == KIND_TOUCHDOWN,
+                        ctl.angle_of_attack(x[5], params, setpoints), hs.phi_d)
+    new_phase = (kind == KIND_TOUCHDOWN) | (kind == KIND_LIFTOFF)
+    new = HybridState(
+        x=jnp.where(active, x_new, hs.x),
+        t=jnp.where(active, t, hs.t),
+        phi_d=phi_new,
+        stance=jnp.where(kind == KIND_TOUCHDOWN, True,
+                         jnp.where(kind == KIND_LIFTOFF, False, hs.stance)),
+        apex_enabled=jnp.where(kind == KIND_LIFTOFF, x[6] > 0.0,
+                               jnp.where(kind == KIND_APEX, False, hs.apex_enabled)),
+        t_phase_start=jnp.where(new_phase, t, hs.t_phase_start),
+        check_min_duration=hs.check_min_duration | new_phase,
+        done=hs.done | (active & stopped),
+        code=jnp.where(active & stopped, code, hs.code).astype(jnp.int32),
+    )
+    return new, jnp.asarray(kind, jnp.int32)

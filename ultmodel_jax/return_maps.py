@@ -1,0 +1,171 @@
+"""Return (Poincare) maps on the apex, touchdown and lift-off sections (spec section 6).
+
+Each map is a pure JAX function `P(z, params, setpoints, thresholds, opts) -> MapResult`
+(no `jit` inside: wrap, `vmap` or `jacfwd` it as needed; `jax.jacfwd` works because the
+solves use `diffrax.ForwardMode`, and event times are differentiated through the root
+finder by the implicit function theorem).
+
+Sections and coordinates:
+
+- apex: `z = [y_c, x_f - x_c, y_f, theta, xd_c, xd_f, yd_f, thetad, phi_d]`
+  (`x_c` dropped by translation invariance, `yd_c = 0`), `R^9`;
+- touchdown, just after the impact: `z = [x_c - x_f, y_c, theta, xd_c, yd_c, thetad]`
+  (foot at rest on the ground; `phi_d` follows from the law), `R^6`;
+- lift-off: `z = [y_c, theta, xd_c, yd_c, thetad, phi_d]` (foot at rest on the ground,
+  `l = l0` fixes `x_c - x_f`), `R^6`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from . import controller as ctl
+from .hybrid import (
+    KIND_APEX,
+    HybridState,
+    advance,
+    flight_start,
+    liftoff_start,
+    stance_start,
+)
+from .params import Params, Setpoints, Thresholds
+from .results import Result
+from .solver import SolverOptions
+
+SECTIONS = {
+    "apex": ("y_c", "x_f - x_c", "y_f", "theta", "xd_c", "xd_f", "yd_f", "thetad", "phi_d"),
+    "touchdown": ("x_c - x_f", "y_c", "theta", "xd_c", "yd_c", "thetad"),
+    "liftoff": ("y_c", "theta", "xd_c", "yd_c", "thetad", "phi_d"),
+}
+
+
+class MapResult(eqx.Module):
+    z: jnp.ndarray  # coordinates on the section after one cycle
+    result: jnp.ndarray  # int32 Result: COMPLETED if the cycle returned to the section
+    period: jnp.ndarray  # s, time of flight from section to section
+    x: jnp.ndarray  # (10,) full state at the return (x_c absolute, from x_c = 0)
+    phi_d: jnp.ndarray  # rad, controller memory at the return
+
+
+# ----------------------------------------------------------------- coordinates
+
+
+def apex_to_state(z):
+    """`(x, phi_d)` of an apex point, with `x_c = 0`, `yd_c = 0`."""
+    z = jnp.asarray(z, jnp.float64)
+    x = jnp.stack([0.0 * z[0], z[0], z[1], z[2], z[3], z[4], 0.0 * z[0], z[5], z[6], z[7]])
+    return x, z[8]
+
+
+def state_to_apex(x, phi_d):
+    return jnp.stack([x[1], x[2] - x[0], x[3], x[4], x[5], x[7], x[8], x[9], phi_d])
+
+
+def touchdown_to_state(z, params: Params, setpoints: Setpoints):
+    """`(x, phi_d)` just after a touchdown, foot at the origin; `phi_d` from the law."""
+    z = jnp.asarray(z, jnp.float64)
+    zero = 0.0 * z[0]
+    x = jnp.stack([z[0], z[1], zero, zero, z[2], z[3], z[4], zero, zero, z[5]])
+    return x, ctl.angle_of_attack(z[3], params, setpoints)
+
+
+def state_to_touchdown(x):
+    return jnp.stack([x[0] - x[2], x[1], x[4], x[5], x[6], x[9]])
+
+
+def liftoff_to_state(z, params: Params):
+    """`(x, phi_d)` at lift-off: foot at the origin at rest, hip `l0` from it, behind."""
+    z = jnp.asarray(z, jnp.float64)
+    y_c, th = z[0], z[1]
+    y_h = y_c - params.d * jnp.cos(th)
+    x_h = jnp.sqrt(params.l0**2 - y_h**2)
+    x_c = x_h + params.d * jnp.sin(th)
+    zero = 0.0 * y_c
+    x = jnp.stack([x_c, y_c, zero, zero, th, z[2], z[3], zero, zero, z[4]])
+    return x, z[5]
+
+
+def state_to_liftoff(x, phi_d):
+    return jnp.stack([x[1], x[4], x[5], x[6], x[9], phi_d])
+
+
+# ----------------------------------------------------------------- maps
+
+
+def _advance_if(hs: HybridState, do, params, setpoints, thresholds, opts):
+    """`advance` only where `do` (elsewhere a zero-length no-op)."""
+    held = eqx.tree_at(lambda h: h.done, hs, hs.done | ~do)
+    new, kind = advance(held, params, setpoints, thresholds, opts)
+    new = eqx.tree_at(lambda h: h.done, new, new.done & (hs.done | do))
+    return new, jnp.where(do, kind, -1)
+
+
+def _defaults(params, setpoints, thresholds, opts):
+    return (Params() if params is None else params,
+            Setpoints() if setpoints is None else setpoints,
+            Thresholds() if thresholds is None else thresholds,
+            SolverOptions() if opts is None else opts)
+
+
+def _finish(hs: HybridState, ok, z):
+    result = jnp.where(hs.done, hs.code, jnp.where(ok, Result.COMPLETED, Result.NO_APEX))
+    return MapResult(z=z, result=result.astype(jnp.int32), period=hs.t, x=hs.x,
+                     phi_d=hs.phi_d)
+
+
+def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
+    """Apex to apex: flight down to touchdown, stance, flight up to the next apex."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    x, phi_d = apex_to_state(z)
+    hs = flight_start(x, 0.0, phi_d)
+    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # touchdown
+    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
+    hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex (or touchdown)
+    return _finish(hs, kind == KIND_APEX, state_to_apex(hs.x, hs.phi_d))
+
+
+def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
+    """Touchdown to touchdown (post-impact states)."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    x, phi_d = touchdown_to_state(z, params, setpoints)
+    hs = stance_start(x, 0.0, phi_d)
+    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
+    hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex or touchdown
+    hs, _ = _advance_if(hs, kind == KIND_APEX, params, setpoints, thresholds, opts)
+    return _finish(hs, jnp.asarray(True), state_to_touchdown(hs.x))
+
+
+def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
+    """Lift-off to lift-off."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    x, phi_d = liftoff_to_state(z, params)
+    hs = liftoff_start(x, 0.0, phi_d)
+    bad = ~jnp.isfinite(x[0])  # hip higher than l0 above the foot: no such lift-off
+    hs = eqx.tree_at(lambda h: (h.done, h.code), hs,
+                     (bad, jnp.where(bad, Result.INVALID_START, hs.code).astype(jnp.int32)))
+    hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex or touchdown
+    hs, _ = _advance_if(hs, kind == KIND_APEX, params, setpoints, thresholds, opts)
+    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
+    return _finish(hs, jnp.asarray(True), state_to_liftoff(hs.x, hs.phi_d))
+
+
+MAPS = {"apex": apex_map, "touchdown": touchdown_map, "liftoff": liftoff_map}
+
+
+def return_map(section: str):
+    """The map function of a section name (`apex`, `touchdown`, `liftoff`)."""
+    if section not in MAPS:
+        raise ValueError(f"unknown section {section!r}; allowed: {', '.join(MAPS)}")
+    return MAPS[section]
+
+
+def to_section(section: str, x, phi_d):
+    """Section coordinates of a full state (the inverse of the `*_to_state` maps)."""
+    if section == "apex":
+        return state_to_apex(x, phi_d)
+    if section == "touchdown":
+        return state_to_touchdown(x)
+    if section == "liftoff":
+        return state_to_liftoff(x, phi_d)
+    raise ValueError(f"unknown section {section!r}; allowed: {', '.join(MAPS)}")
