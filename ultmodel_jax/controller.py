@@ -39,7 +39,8 @@ def controls(x, params: Params, setpoints: Setpoints, phi_d, stance):
 
 
 def angle_of_attack(xd_c, params: Params, setpoints: Setpoints):
-    """Touchdown law $\\varphi_d \\leftarrow \\varphi_0 + K(\\dot x_c^{des} - \\dot x_c)$."""
+    """Touchdown law
+    $\\varphi_d \\leftarrow \\varphi_0 + K(\\dot x_c^{des} - \\dot x_c)$."""
     return params.phi0 + params.K * (setpoints.xd_c_des - xd_c)
 
 

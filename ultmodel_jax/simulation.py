@@ -19,7 +19,6 @@ from .hybrid import (
     KIND_APEX,
     KIND_LIFTOFF,
     KIND_TOUCHDOWN,
-    HybridState,
     advance,
     flight_start,
     start_check,

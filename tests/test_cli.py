@@ -1,0 +1,85 @@
+"""The CLI as a user runs it: `ultmodel simulate --json` schema, the gait figure and the
+animation files, and clear errors for bad input (exit code 2, message names the
+parameter)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ultmodel_jax.cli import main
+
+
+def run_cli(args, capsys):
+    code = main(args)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_simulate_json_schema(capsys):
+    code, out, _ = run_cli(["simulate", "--start", "upright", "--steps", "5", "--json",
+                            "--dense-dt", "0.01"], capsys)
+    assert code == 0
+    d = json.loads(out)
+    assert {"steps_completed", "result", "events", "trajectory"} <= set(d)
+    assert isinstance(d["steps_completed"], int)
+    assert d["result"] in ("completed", "trunk_tilt", "trunk_low", "moving_backwards")
+    kinds = [e["kind"] for e in d["events"]]
+    assert kinds[:2] == ["touchdown", "liftoff"]
+    for e in d["events"]:
+        assert set(e) == {"kind", "t", "state", "phi_d"} and len(e["state"]) == 10
+    ts = [e["t"] for e in d["events"]]
+    assert ts == sorted(ts)
+    tr = d["trajectory"]
+    assert len(tr["t"]) == len(tr["state"]) == len(tr["phase"]) > 10
+    assert set(tr["phase"]) == {"flight", "stance"}
+    assert np.all(np.diff(tr["t"]) >= 0)
+    # the dense trajectory passes through the events (to solver tolerance)
+    td = d["events"][0]
+    i = tr["t"].index(td["t"])
+    np.testing.assert_allclose(tr["state"][i][:7], td["state"][:7], atol=1e-7)
+
+
+def test_simulate_set_and_state(capsys):
+    state = "[0.0, 1.06860388, 0.32491914, 0.05, 0.18930624, 1.86269904, 0.0, " \
+            "1.86269904, 0.0, -1.13173128]"
+    code, out, _ = run_cli(["simulate", "--state", state, "--set", "c=3800", "--xd-des",
+                            "2.5", "--l0-des", "0.05", "--steps", "10", "--json"], capsys)
+    d = json.loads(out)
+    assert code == 0 and d["parameters"]["c"] == 3800.0
+    assert d["steps_completed"] >= 3 and d["trajectory"] is None
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--set", "m_c=-1"], "'m_c' must be > 0"),
+    (["--set", "foo=1"], "unknown parameter 'foo'"),
+    (["--set", "k"], "NAME=VALUE"),
+    (["--l0-des", "1.5"], "'l0_des' must be in [0, l0)"),
+    (["--state", "[1, 2]"], "10 finite numbers"),
+    (["--steps", "0"], "--steps must be >= 1"),
+])
+def test_bad_input_is_a_clear_error(capsys, args, words):
+    code, _, err = run_cli(["simulate", *args], capsys)
+    assert code == 2
+    assert words in err
+
+
+def test_gait_and_animate_write_files(tmp_path, capsys):
+    png = tmp_path / "gait.png"
+    code, _, _ = run_cli(["gait", "--out", str(png), "--steps", "1"], capsys)
+    assert code == 0 and png.stat().st_size > 20000
+    gif = tmp_path / "hop.gif"
+    code, out, _ = run_cli(["animate", "--out", str(gif), "--steps", "1", "--fps", "5",
+                            "--json"], capsys)
+    assert code == 0 and gif.stat().st_size > 5000 and json.loads(out)["frames"] > 3
+    code, _, err = run_cli(["animate", "--out", str(tmp_path / "x.avi"), "--steps", "1"],
+                           capsys)
+    assert code == 2 and ".gif" in err
+
+
+def test_module_entry_point():
+    r = subprocess.run([sys.executable, "-m", "ultmodel_jax", "--version"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip()

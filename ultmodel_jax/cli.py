@@ -1,0 +1,224 @@
+"""Command line: `ultmodel` (also `python -m ultmodel_jax`).
+
+Subcommands: `simulate`, `gait`, `animate`. Common options: `--xd-des`, `--l0-des`,
+`--set NAME=VALUE` (any parameter, set-point or fall threshold; SI units, radians),
+`--json` (one JSON object on stdout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from . import __version__
+from .params import ALL_NAMES, Params, Setpoints, Thresholds, as_dict, validate, with_values
+from .results import Result
+from .starts import START_NAMES, start_state
+
+
+class CLIError(Exception):
+    pass
+
+
+def _common(p: argparse.ArgumentParser):
+    p.add_argument("--xd-des", type=float, default=None,
+                   help="desired forward speed xd_c_des (m/s), default 5.0")
+    p.add_argument("--l0-des", type=float, default=None,
+                   help="swing leg retraction l0_des (m), default 0.087")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="set any parameter (repeatable): " + ", ".join(ALL_NAMES))
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _start_opts(p: argparse.ArgumentParser, default_steps: int):
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--start", choices=START_NAMES, default=None,
+                   help="named start: the paper's apex states 'diamond', 'X', or "
+                        "'upright' (default)")
+    g.add_argument("--state", default=None,
+                   help='explicit 10-vector flight state "[x_c, y_c, x_f, y_f, theta, '
+                        'xd_c, yd_c, xd_f, yd_f, thetad]"')
+    p.add_argument("--phi-d", type=float, default=None,
+                   help="first swing's desired angle of attack (rad); default: the law")
+    p.add_argument("--steps", type=int, default=default_steps, help="steps to simulate")
+
+
+def _model(args):
+    values = {}
+    for item in args.set:
+        if "=" not in item:
+            raise CLIError(f"--set expects NAME=VALUE, got {item!r}")
+        name, val = item.split("=", 1)
+        name = name.strip()
+        if name not in ALL_NAMES:
+            raise CLIError(f"--set: unknown parameter {name!r}; allowed: "
+                           f"{', '.join(ALL_NAMES)}")
+        try:
+            values[name] = float(val)
+        except ValueError:
+            raise CLIError(f"--set {name}: value {val!r} is not a number") from None
+    if args.xd_des is not None:
+        values["xd_c_des"] = args.xd_des
+    if args.l0_des is not None:
+        values["l0_des"] = args.l0_des
+    try:
+        p, s, t = with_values(Params(), Setpoints(), Thresholds(), **values)
+        validate(p, s, t)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    return p, s, t
+
+
+def _state(args, p, s):
+    if args.state is not None:
+        try:
+            x = np.asarray(json.loads(args.state), dtype=float)
+        except (json.JSONDecodeError, TypeError, ValueError):
+            raise CLIError(f"--state must be a JSON list of 10 numbers, got "
+                           f"{args.state!r}") from None
+        if x.shape != (10,) or not np.all(np.isfinite(x)):
+            raise CLIError(f"--state must be 10 finite numbers, got {args.state!r}")
+        return x, "state"
+    name = args.start or "upright"
+    return start_state(name, p, s), name
+
+
+def _run(args):
+    from .simulation import dense_trajectory, simulate
+
+    p, s, t = _model(args)
+    x0, start = _state(args, p, s)
+    if args.steps < 1:
+        raise CLIError(f"--steps must be >= 1, got {args.steps}")
+    sim = simulate(x0, p, s, n_steps=args.steps, phi_d0=args.phi_d, thresholds=t)
+    return p, s, t, x0, start, sim, dense_trajectory
+
+
+def _events_json(sim):
+    out = []
+    for kind, ev in (("touchdown", sim.touchdown), ("liftoff", sim.liftoff),
+                     ("apex", sim.apex)):
+        for tt, x, v, pd in zip(np.asarray(ev.t), np.asarray(ev.state),
+                                np.asarray(ev.valid), np.asarray(ev.phi_d), strict=True):
+            if v:
+                out.append({"kind": kind, "t": float(tt), "state": [float(a) for a in x],
+                            "phi_d": float(pd)})
+    return sorted(out, key=lambda e: e["t"])
+
+
+def cmd_simulate(args):
+    p, s, t, x0, start, sim, dense_trajectory = _run(args)
+    traj = None
+    if args.dense_dt is not None:
+        if not args.dense_dt > 0:
+            raise CLIError(f"--dense-dt must be > 0, got {args.dense_dt}")
+        tr = dense_trajectory(sim, p, s, dt=args.dense_dt)
+        traj = {"t": tr.t.tolist(), "state": tr.state.tolist(),
+                "phase": ["stance" if a else "flight" for a in tr.stance]}
+    res = Result(int(sim.result))
+    out = {
+        "steps_completed": int(sim.steps_completed),
+        "result": res.label,
+        "result_message": res.message,
+        "step_results": [Result(int(c)).label for c in np.asarray(sim.step_result)],
+        "events": _events_json(sim),
+        "trajectory": traj,
+        "start": start,
+        "x0": [float(a) for a in x0],
+        "phi_d0": float(sim.phi_d0),
+        "t_end": float(sim.t_end),
+        "x_end": [float(a) for a in np.asarray(sim.x_end)],
+        "parameters": as_dict(p, s, t),
+        "version": __version__,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"start {start}: {out['steps_completed']} of {args.steps} steps completed; "
+              f"result: {res.label} ({res.message}) at t = {out['t_end']:.4f} s")
+        for e in out["events"]:
+            x = e["state"]
+            print(f"  {e['kind']:9s} t={e['t']:8.4f}  y_c={x[1]:.4f}  theta={x[4]:+.4f}  "
+                  f"xd_c={x[5]:.4f}  phi_d={e['phi_d']:.4f}")
+    return 0
+
+
+def cmd_gait(args):
+    from .plotting import gait_figure
+
+    p, s, t, x0, start, sim, dense_trajectory = _run(args)
+    tr = dense_trajectory(sim, p, s, dt=args.dt)
+    fig = gait_figure(sim, tr, p, s, step=args.cycle)
+    fig.savefig(args.out, dpi=args.dpi, bbox_inches="tight")
+    info = {"out": args.out, "steps_completed": int(sim.steps_completed),
+            "result": Result(int(sim.result)).label, "cycle": args.cycle}
+    print(json.dumps(info) if args.json else
+          f"wrote {args.out} (run: {info['steps_completed']} steps, {info['result']})")
+    return 0
+
+
+def cmd_animate(args):
+    from .plotting import animate
+
+    p, s, t, x0, start, sim, dense_trajectory = _run(args)
+    tr = dense_trajectory(sim, p, s, dt=1e-3)
+    try:
+        n = animate(tr, p, args.out, fps=args.fps, speed=args.speed)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    info = {"out": args.out, "frames": n, "steps_completed": int(sim.steps_completed),
+            "result": Result(int(sim.result)).label}
+    print(json.dumps(info) if args.json else f"wrote {args.out} ({n} frames)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="ultmodel",
+        description="ULT-model hopper simulator (JAX). Angles in radians, SI units.")
+    ap.add_argument("--version", action="version", version=__version__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    sp = sub.add_parser("simulate", help="simulate N steps from a flight state")
+    _common(sp)
+    _start_opts(sp, 5)
+    sp.add_argument("--dense-dt", type=float, default=None,
+                    help="also return a dense trajectory sampled every DT seconds")
+    sp.set_defaults(func=cmd_simulate)
+
+    gp = sub.add_parser("gait", help="the paper's gait-cycle figure for this model")
+    _common(gp)
+    _start_opts(gp, 3)
+    gp.add_argument("--out", required=True, help="output image (.png, .pdf, .svg)")
+    gp.add_argument("--cycle", type=int, default=0,
+                    help="which step to draw (touchdown CYCLE to CYCLE+1), default 0")
+    gp.add_argument("--dt", type=float, default=1e-3, help="sampling step (s)")
+    gp.add_argument("--dpi", type=int, default=120)
+    gp.set_defaults(func=cmd_gait)
+
+    an = sub.add_parser("animate", help="animate the hopper over a few steps")
+    _common(an)
+    _start_opts(an, 3)
+    an.add_argument("--out", required=True, help="output .gif (or .mp4 with ffmpeg)")
+    an.add_argument("--fps", type=int, default=25)
+    an.add_argument("--speed", type=float, default=0.25, help="playback speed factor")
+    an.set_defaults(func=cmd_animate)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except CLIError as e:
+        print(f"ultmodel {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
