@@ -104,15 +104,25 @@ def advance(hs: HybridState, params: Params, setpoints: Setpoints,
     t1 = jnp.maximum(t1, hs.t)
     seg = solve_segment(hs.x, hs.t, t1, hs.phi_d, hs.stance, hs.apex_enabled, params,
                         setpoints, thresholds, opts)
-    x, t = seg.x, seg.t
+    return apply_transition(hs, seg.x, seg.t, seg.event, seg.failure, params, setpoints,
+                            thresholds)
+
+
+def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
+                     setpoints: Setpoints, thresholds: Thresholds):
+    """The reset and checks after a segment that ended at `(t, x)` with `event` (an
+    index into `events.EVENT_FNS`, or `EV_NONE` at the phase time limit) and `failure`
+    (a solver-failure Result code, 0 if none). Shared by `advance` (diffrax
+    `diffeqsolve` segments) and the sweep engine (its own stepping loop)."""
+    active = ~hs.done
     dur = t - hs.t_phase_start
     too_short = hs.check_min_duration & (dur < thresholds.t_phase_min)
-    is_td = seg.event == ev.EV_TOUCHDOWN
-    is_lo = seg.event == ev.EV_LIFTOFF
-    is_ap = seg.event == ev.EV_APEX
+    is_td = event == ev.EV_TOUCHDOWN
+    is_lo = event == ev.EV_LIFTOFF
+    is_ap = event == ev.EV_APEX
 
     # Why the run stops here (0: it goes on). Later assignments take priority.
-    code = jnp.where(seg.event == ev.EV_NONE,
+    code = jnp.where(event == ev.EV_NONE,
                      jnp.where(hs.stance, Result.STANCE_TOO_LONG, Result.FLIGHT_TOO_LONG),
                      0)
     code = jnp.where(is_td & (dyn.leg_length(x, params) >= params.l0),
@@ -125,10 +135,10 @@ def advance(hs: HybridState, params: Params, setpoints: Setpoints,
     code = jnp.where(is_lo & too_short, Result.STANCE_TOO_SHORT, code)
     state_fall = ev.fall_code(x, params, thresholds)
     code = jnp.where(state_fall != 0, state_fall, code)
-    code = jnp.where(seg.event == ev.EV_TRUNK_LOW, Result.TRUNK_LOW, code)
-    code = jnp.where(seg.event == ev.EV_HIP, Result.HIP_BELOW_GROUND, code)
-    code = jnp.where(seg.event == ev.EV_TILT, Result.TRUNK_TILT, code)
-    code = jnp.where(seg.failure != 0, seg.failure, code)
+    code = jnp.where(event == ev.EV_TRUNK_LOW, Result.TRUNK_LOW, code)
+    code = jnp.where(event == ev.EV_HIP, Result.HIP_BELOW_GROUND, code)
+    code = jnp.where(event == ev.EV_TILT, Result.TRUNK_TILT, code)
+    code = jnp.where(failure != 0, failure, code)
     code = jnp.asarray(code, jnp.int32)
     stopped = code != 0
 
