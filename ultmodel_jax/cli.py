@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
@@ -175,6 +176,65 @@ def cmd_animate(args):
     return 0
 
 
+def cmd_sweep(args):
+    from .sweep import steps_to_fall
+
+    axes = [("xd_c_des", args.xd_des), ("l0_des", args.l0_des)]
+    for item in args.axis:
+        if "=" not in item:
+            raise CLIError(f"--axis expects NAME=SPEC, got {item!r}")
+        name, spec = item.split("=", 1)
+        axes.append((name.strip(), spec))
+    p, s, t = _model(argparse.Namespace(set=args.set, xd_des=None, l0_des=None))
+    state = None
+    if args.state is not None:
+        state, _ = _state(args, p, s)
+    if args.coordinator:
+        import jax
+
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    try:
+        ds, st = steps_to_fall(axes, p, s, t, start=args.start or "upright", state=state,
+                               phi_d0=args.phi_d, n_steps=args.steps, out=args.out,
+                               lanes=args.lanes, chunk_per_device=args.chunk,
+                               progress=not args.no_progress and not args.json)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    sf = ds.steps_to_fall.values
+    info = {"out": args.out, "cells": int(sf.size),
+            "survivors": int((sf >= args.steps).sum()), "stats": st.as_dict()}
+    if args.json:
+        print(json.dumps(info))
+    else:
+        d = info["stats"]
+        print(f"wrote {args.out}: {info['cells']} cells, {info['survivors']} survive "
+              f"{args.steps} steps; jit {d['jit_s']:.1f} s, run {d['run_s']:.1f} s, "
+              f"{d['us_per_lane_hop']:.0f} us per lane-hop, lane efficiency "
+              f"{d['lane_efficiency']:.2f}, {d['devices']} device(s)"
+              + (f", {d['chunks_resumed']} chunk(s) resumed" if d["chunks_resumed"]
+                 else ""))
+    return 0
+
+
+def cmd_plot_sweep(args):
+    from .sweep import open_sweep
+    from .sweep_plot import plot_sweep
+
+    try:
+        ds = open_sweep(args.file)
+        isel = {}
+        for item in args.isel:
+            name, i = item.split("=", 1)
+            isel[name.strip()] = int(i)
+        fig = plot_sweep(ds, isel)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    fig.savefig(args.out, dpi=args.dpi)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="ultmodel",
@@ -206,12 +266,58 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--fps", type=int, default=25)
     an.add_argument("--speed", type=float, default=0.25, help="playback speed factor")
     an.set_defaults(func=cmd_animate)
+
+    sw = sub.add_parser("sweep", help="steps-to-fall map over a grid (main job)")
+    sw.add_argument("--xd-des", default="2:7:26",
+                    help="xd_c_des axis START:STOP:NUM or v1,v2,... (m/s), default 2:7:26")
+    sw.add_argument("--l0-des", default="0:0.2:21",
+                    help="l0_des axis (m), default 0:0.2:21")
+    sw.add_argument("--axis", action="append", default=[], metavar="NAME=SPEC",
+                    help="another axis (repeatable): any parameter, set-point, "
+                         "threshold, a start offset d_<state> (e.g. d_y_c), or phi_d0")
+    sw.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="fixed parameter values (repeatable)")
+    _start_opts(sw, 100)
+    sw.add_argument("--out", default="sweep.nc", help="output netCDF file")
+    sw.add_argument("--lanes", type=int, default=512, help="lanes per device")
+    sw.add_argument("--chunk", type=int, default=None,
+                    help="cells per device per chunk (resume granularity), default "
+                         "4 x lanes")
+    sw.add_argument("--no-progress", action="store_true")
+    sw.add_argument("--json", action="store_true", help="print a JSON summary")
+    sw.add_argument("--coordinator", default=None,
+                    help="host:port of process 0, for a multi-process sweep")
+    sw.add_argument("--num-processes", type=int, default=None)
+    sw.add_argument("--process-id", type=int, default=None)
+    sw.set_defaults(func=cmd_sweep)
+
+    ps = sub.add_parser("plot-sweep", help="the paper's Fig. 'sweep' from a sweep file")
+    ps.add_argument("file")
+    ps.add_argument("--out", required=True)
+    ps.add_argument("--isel", action="append", default=[], metavar="AXIS=INDEX",
+                    help="index of an extra axis to show (default 0)")
+    ps.add_argument("--dpi", type=int, default=120)
+    ps.set_defaults(func=cmd_plot_sweep)
     return ap
+
+
+def use_all_cpu_cores():
+    """Split the host CPU into one JAX device per core (sweeps run one lane pool per
+    device) unless the user set XLA_FLAGS' device count; only effective before JAX
+    starts its backends."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}"
+                                   ).strip()
 
 
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    if args.cmd == "sweep":
+        use_all_cpu_cores()
     try:
         return args.func(args)
     except CLIError as e:

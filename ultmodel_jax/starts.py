@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from . import controller as ctl
@@ -24,6 +25,18 @@ PAPER_STATES = {
 START_NAMES = ("diamond", "X", "upright")
 
 
+def upright_state(params: Params, setpoints: Setpoints, foot_clearance=0.05):
+    """`upright_start` as a traceable JAX function (vmapped over cells by sweeps)."""
+    xd = jnp.asarray(setpoints.xd_c_des, jnp.float64)
+    l = params.l0 - setpoints.l0_des
+    phi = ctl.angle_of_attack(xd, params, setpoints)
+    # foot relative to hip: -r_l = l (cos phi, -sin phi)
+    y_h = foot_clearance + l * jnp.sin(phi)
+    zero = 0.0 * xd
+    return jnp.stack([zero, y_h + params.d, l * jnp.cos(phi), zero + foot_clearance, zero,
+                      xd, zero, xd, zero, zero])
+
+
 def upright_start(params: Params | None = None, setpoints: Setpoints | None = None,
                   foot_clearance: float = 0.05) -> np.ndarray:
     """A neutral apex start.
@@ -35,14 +48,7 @@ def upright_start(params: Params | None = None, setpoints: Setpoints | None = No
     """
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
-    xd = float(setpoints.xd_c_des)
-    l = float(params.l0) - float(setpoints.l0_des)
-    phi = float(ctl.angle_of_attack(xd, params, setpoints))
-    d = float(params.d)
-    # foot relative to hip: -r_l = l (cos phi, -sin phi)
-    y_h = foot_clearance + l * np.sin(phi)
-    x_f = l * np.cos(phi)
-    return np.array([0.0, y_h + d, x_f, foot_clearance, 0.0, xd, 0.0, xd, 0.0, 0.0])
+    return np.asarray(upright_state(params, setpoints, foot_clearance))
 
 
 def start_state(name: str, params: Params | None = None,

@@ -1,0 +1,326 @@
+"""The sweep engine: many independent hopper runs in one vmapped stepping loop, with
+lane refill.
+
+`simulate` solves each segment with `diffrax.diffeqsolve`; under `vmap` every lane then
+waits for the slowest lane of every segment, and for the slowest run of the batch. The
+engine instead runs a single `lax.while_loop` whose body is *one solver step for every
+lane*: an unrolled Tsit5 step on diffrax's tableau (`rk.step`), diffrax's
+`PIDController.adapt_step_size`, and event detection by sign change. The few lanes
+whose step crossed an event (about 1 % per iteration) are gathered into a small buffer,
+where `optimistix.Newton` locates the event on diffrax's Tsit5 dense interpolant, the
+transition is applied, and a lane whose run finished (fall or N steps) writes its
+result and takes the next cell of the queue. So no lane idles while work is left
+(lane-use efficiency is reported), and the costly event work is not paid by every lane.
+A lane that crossed an event while the buffer was full simply retries the same step
+in the next iteration (same inputs, same result).
+
+Transitions use `hybrid.apply_transition`, the same code as `simulate`. Every lane's
+arithmetic depends only on its own cell, so a cell's result does not depend on the
+batch it runs in (checked bitwise in the tests). Results agree with `simulate` to
+solver tolerance, not bitwise: the engine carries the step size across a transition,
+where `diffeqsolve` re-selects it.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from . import controller as ctl
+from . import events as ev
+from . import rk
+from .hybrid import (
+    KIND_APEX,
+    KIND_TOUCHDOWN,
+    HybridState,
+    apply_transition,
+    flight_start,
+    start_check,
+)
+from .params import Params, Setpoints, Thresholds
+from .results import Result
+from .solver import SolverOptions
+
+_TERM = diffrax.ODETerm(ctl.vector_field)
+_DIRS = np.asarray(ev.EVENT_DIRECTIONS)  # numpy: importing must not start a backend
+INITIAL_DT = 1e-4  # s, first step of every run
+
+
+class Cells(eqx.Module):
+    """Per-cell inputs, each leaf with a leading cell axis."""
+
+    params: Params
+    setpoints: Setpoints
+    thresholds: Thresholds
+    x0: jnp.ndarray  # (n, 10) start state (flight)
+    phi_d0: jnp.ndarray  # (n,) first swing's phi_d
+    real: jnp.ndarray  # (n,) bool, False for padding
+
+
+class CellResult(eqx.Module):
+    steps: jnp.ndarray  # int32, steps completed (steps to fall)
+    result: jnp.ndarray  # int32 Result
+    apex_x: jnp.ndarray  # (10,) last apex state of a step (NaN if none)
+    apex_phi_d: jnp.ndarray
+    t_end: jnp.ndarray  # s, time at which the run ended
+
+
+class Lane(eqx.Module):
+    hs: HybridState
+    n_td: jnp.ndarray
+    dt: jnp.ndarray
+    f0: jnp.ndarray  # (10,) vector field at the current point (FSAL)
+    pid_state: tuple
+    ev_prev: jnp.ndarray  # (6,) event function values at the current point
+    seg_steps: jnp.ndarray  # solver steps in the current segment
+    cell: jnp.ndarray  # int32 cell index, -1 when idle
+    params: Params
+    setpoints: Setpoints
+    thresholds: Thresholds
+    apex_x: jnp.ndarray
+    apex_phi_d: jnp.ndarray
+
+
+def _args(hs: HybridState, p, s, th):
+    return (p, s, hs.phi_d, hs.stance, hs.apex_enabled, th)
+
+
+def _event_values(t, x, args):
+    return jnp.stack([jnp.asarray(f(t, x, args), jnp.float64) for f in ev.EVENT_FNS])
+
+
+def _pid(opts: SolverOptions):
+    return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol)
+
+
+def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
+    """A lane loaded with cell `i` (`cell = -1`, idle, if `i` is out of range)."""
+    n = cells.x0.shape[0]
+    j = jnp.clip(i, 0, n - 1)
+    take = lambda tree: jax.tree_util.tree_map(lambda a: a[j], tree)  # noqa: E731
+    p, s, th = take(cells.params), take(cells.setpoints), take(cells.thresholds)
+    x0, phi0 = cells.x0[j], cells.phi_d0[j]
+    hs = start_check(flight_start(x0, 0.0, phi0), p, th)
+    args = _args(hs, p, s, th)
+    # A fixed small first step (the controller grows it by up to 10x per step); cheaper
+    # than diffrax's initial-step selection.
+    dt0 = jnp.asarray(INITIAL_DT, jnp.float64)
+    _, pid_state = _pid(opts).init(_TERM, 0.0, th.t_phase_max, x0, dt0, args,
+                                   opts.solver.func, rk.ERROR_ORDER)
+    in_range = (i >= 0) & (i < n)
+    return Lane(
+        hs=hs,
+        n_td=jnp.asarray(0, jnp.int32),
+        dt=dt0,
+        f0=ctl.vector_field(0.0, x0, args),
+        pid_state=pid_state,
+        ev_prev=_event_values(0.0, x0, args),
+        seg_steps=jnp.asarray(0, jnp.int32),
+        cell=jnp.where(in_range & cells.real[j], i, -1).astype(jnp.int32),
+        params=p,
+        setpoints=s,
+        thresholds=th,
+        apex_x=jnp.full((10,), jnp.nan),
+        apex_phi_d=jnp.asarray(jnp.nan),
+    )
+
+
+def _lane_step(L: Lane, opts: SolverOptions):
+    """One solver step of one lane; event detection, no transition yet."""
+    hs = L.hs
+    running = (L.cell >= 0) & ~hs.done
+    args = _args(hs, L.params, L.setpoints, L.thresholds)
+    t0 = hs.t
+    t_lim = hs.t_phase_start + L.thresholds.t_phase_max
+    t1 = jnp.minimum(t0 + L.dt, t_lim)
+    t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
+    y1, y_err, f1, k = rk.step(ctl.vector_field, t0, hs.x, t1 - t0, L.f0, args)
+    keep, next_t0, next_t1, _, pid_state, _ = _pid(opts).adapt_step_size(
+        t0, t1, hs.x, y1, args, y_err, rk.ERROR_ORDER, L.pid_state)
+    finite = jnp.all(jnp.isfinite(y1))
+    keep = keep & finite
+    ev_new = _event_values(t1, y1, args)
+    up = (ev_new > 0) & (L.ev_prev <= 0)
+    down = (ev_new <= 0) & (L.ev_prev > 0)
+    trig = jnp.where(_DIRS, up, down) & keep
+    any_trig = jnp.any(trig)
+    frac = jnp.where(trig, L.ev_prev / (L.ev_prev - ev_new), jnp.inf)
+    idx = jnp.argmin(frac).astype(jnp.int32)
+    t_guess = t0 + jnp.clip(jnp.min(frac), 0.0, 1.0) * (t1 - t0)
+    at_limit = keep & ~any_trig & (t1 >= t_lim)
+    seg_steps = L.seg_steps + 1
+    dt_next = next_t1 - next_t0
+    failure = jnp.where(~finite & (L.dt < 1e-14), Result.SOLVER_FAILED, 0)
+    failure = jnp.where(seg_steps > opts.max_solver_steps, Result.SOLVER_MAX_STEPS,
+                        failure)
+    need = running & (any_trig | at_limit | (failure != 0))
+    return dict(y1=y1, f1=f1, k=k, keep=keep, dt_next=dt_next, pid_state=pid_state,
+                ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
+                seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
+                running=running, need=need, t0=t0, t1=t1)
+
+
+def _plain_update(L: Lane, st) -> Lane:
+    """Accept or reject a step that crossed no event (all lanes, elementwise)."""
+    running = st["running"]
+    accept = running & st["keep"] & ~st["need"]
+    hs = eqx.tree_at(lambda h: (h.x, h.t), L.hs,
+                     (jnp.where(accept, st["y1"], L.hs.x),
+                      jnp.where(accept, st["t1"], L.hs.t)))
+    dt = jnp.where(jnp.isfinite(st["dt_next"]) & (st["dt_next"] > 0), st["dt_next"],
+                   0.25 * L.dt)  # a NaN step shrinks the next one
+    move = running & ~st["need"]
+    return eqx.tree_at(
+        lambda l: (l.hs, l.dt, l.f0, l.pid_state, l.ev_prev, l.seg_steps),
+        L,
+        (hs,
+         jnp.where(move, dt, L.dt),
+         jnp.where(accept, st["f1"], L.f0),
+         jax.tree_util.tree_map(lambda a, b: jnp.where(move, a, b), st["pid_state"],
+                                L.pid_state),
+         jnp.where(accept, st["ev_new"], L.ev_prev),
+         jnp.where(move, st["seg_steps"], L.seg_steps).astype(jnp.int32)),
+    )
+
+
+def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
+    """For a lane whose step crossed an event (or hit a limit): locate the event on the
+    dense interpolant, apply the transition, restart the solver. Returns the lane and
+    whether its run finished."""
+    hs = L.hs
+    args = _args(hs, L.params, L.setpoints, L.thresholds)
+    interp = rk.Interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x, y1=st["y1"], k=st["k"])
+    trig = st["trig"]
+
+    def g(t, _):
+        # lanes without a crossing solve a trivial problem (converged at once)
+        val = _event_values(t, interp.evaluate(t), args)[st["idx"]]
+        return jnp.where(trig, val, t - st["t_guess"])
+
+    sol = optx.root_find(g, optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
+                         st["t_guess"], options=dict(lower=st["t0"], upper=st["t1"]),
+                         throw=False, max_steps=64)
+    t_ev = jnp.clip(sol.value, st["t0"], st["t1"])
+    x_ev = interp.evaluate(t_ev)
+    event = jnp.where(trig, st["idx"], ev.EV_NONE)
+    t_tr = jnp.where(trig, t_ev, st["t1"])
+    x_tr = jnp.where(trig, x_ev, st["y1"])
+    new_hs, kind = apply_transition(hs, x_tr, t_tr, event, st["failure"], L.params,
+                                    L.setpoints, L.thresholds)
+    n_td = L.n_td + (kind == KIND_TOUCHDOWN).astype(jnp.int32)
+    new_hs = eqx.tree_at(lambda h: h.done, new_hs, new_hs.done | (n_td == n_steps + 1))
+    is_apex = (kind == KIND_APEX) & (L.n_td >= 1)
+    args_new = _args(new_hs, L.params, L.setpoints, L.thresholds)
+    new = eqx.tree_at(
+        lambda l: (l.hs, l.n_td, l.dt, l.f0, l.pid_state, l.ev_prev, l.seg_steps,
+                   l.apex_x, l.apex_phi_d),
+        L,
+        (new_hs, n_td,
+         jnp.where(jnp.isfinite(st["dt_next"]) & (st["dt_next"] > 0), st["dt_next"],
+                   L.dt),
+         ctl.vector_field(new_hs.t, new_hs.x, args_new),
+         st["pid_state"],
+         _event_values(new_hs.t, new_hs.x, args_new),
+         jnp.asarray(0, jnp.int32),
+         jnp.where(is_apex, new_hs.x, L.apex_x),
+         jnp.where(is_apex, new_hs.phi_d, L.apex_phi_d)),
+    )
+    return new, new.hs.done
+
+
+def _result_of(L: Lane) -> CellResult:
+    steps = jnp.maximum(L.n_td - 1, 0).astype(jnp.int32)
+    return CellResult(steps=steps, result=L.hs.code, apex_x=L.apex_x,
+                      apex_phi_d=L.apex_phi_d, t_end=L.hs.t)
+
+
+class PoolStats(eqx.Module):
+    iterations: jnp.ndarray
+    busy_lane_iterations: jnp.ndarray  # lane-iterations that advanced a running cell
+    accepted_steps: jnp.ndarray
+    deferred: jnp.ndarray  # event steps retried because the event buffer was full
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+def _put(tree, idx, sub):
+    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, sub)
+
+
+def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
+             event_slots: int | None = None):
+    """Run every cell of `cells` (leading axis) with `n_lanes` lanes and lane refill.
+
+    `event_slots` lanes per iteration get event handling (default `n_lanes // 8`, at
+    least 8). Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX."""
+    n = cells.x0.shape[0]
+    E = min(n_lanes, max(8, n_lanes // 8) if event_slots is None else event_slots)
+    lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
+        jnp.arange(n_lanes, dtype=jnp.int32))
+    out0 = CellResult(
+        steps=jnp.zeros((n,), jnp.int32),
+        result=jnp.full((n,), Result.NOT_RUN, jnp.int32),
+        apex_x=jnp.full((n, 10), jnp.nan),
+        apex_phi_d=jnp.full((n,), jnp.nan),
+        t_end=jnp.full((n,), jnp.nan),
+    )
+    head0 = jnp.asarray(min(n_lanes, n), jnp.int32)
+    zero = jnp.asarray(0, jnp.int64)
+    stats0 = PoolStats(zero, zero, zero, zero)
+
+    def cond(c):
+        return jnp.any(c[0].cell >= 0)
+
+    def body(c):
+        lanes, out, head, stats = c
+        st = jax.vmap(lambda L: _lane_step(L, opts))(lanes)
+        # lanes loaded done (invalid start, padding) also need the finish path
+        need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
+        lanes = jax.vmap(_plain_update)(lanes, st)
+        (sel,) = jnp.nonzero(need, size=E, fill_value=n_lanes)
+        valid = sel < n_lanes
+        sub = _take(lanes, jnp.minimum(sel, n_lanes - 1))
+        sub_st = _take(st, jnp.minimum(sel, n_lanes - 1))
+        sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
+            sub, sub_st)
+        # a lane that was already done only needs to be reported and refilled
+        was_done = sub.hs.done
+        sub_new = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(was_done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            sub_new, sub)
+        fin = (fin | was_done) & valid & (sub.cell >= 0)
+        res = jax.vmap(_result_of)(sub_new)
+        dest = jnp.where(fin, sub.cell, n)
+        out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
+                                     res)
+        rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
+        new_idx = jnp.where(fin, head + rank, -1)
+        head = head + jnp.sum(fin).astype(jnp.int32)
+        fresh = jax.vmap(lambda i: _init_lane(cells, i, opts))(new_idx)
+        sub_new = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+            fresh, sub_new)
+        lanes = _put(lanes, jnp.where(valid, sel, n_lanes), sub_new)
+        stats = PoolStats(
+            stats.iterations + 1,
+            stats.busy_lane_iterations + jnp.sum(st["running"]),
+            stats.accepted_steps + jnp.sum(st["running"] & st["keep"]),
+            stats.deferred + jnp.maximum(jnp.sum(need) - E, 0))
+        return lanes, out, head, stats
+
+    _, out, _, stats = jax.lax.while_loop(cond, body, (lanes, out0, head0, stats0))
+    return out, stats
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "n_lanes", "opts", "event_slots"))
+def run_pool_jit(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
+                 event_slots: int | None = None):
+    return run_pool(cells, n_steps, n_lanes, opts, event_slots)
