@@ -179,6 +179,15 @@ def cmd_animate(args):
 def cmd_sweep(args):
     from .sweep import steps_to_fall
 
+    if args.coordinator:
+        import jax
+
+        if args.num_processes is None or args.process_id is None:
+            raise CLIError("--coordinator needs --num-processes and --process-id")
+        # CPU processes talk through gloo collectives (GPUs use their own)
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
     axes = [("xd_c_des", args.xd_des), ("l0_des", args.l0_des)]
     for item in args.axis:
         if "=" not in item:
@@ -189,11 +198,6 @@ def cmd_sweep(args):
     state = None
     if args.state is not None:
         state, _ = _state(args, p, s)
-    if args.coordinator:
-        import jax
-
-        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
     try:
         ds, st = steps_to_fall(axes, p, s, t, start=args.start or "upright", state=state,
                                phi_d0=args.phi_d, n_steps=args.steps, out=args.out,

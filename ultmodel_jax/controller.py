@@ -20,7 +20,7 @@ def stance_torque(x, params: Params):
     l2 = r[0] ** 2 + r[1] ** 2
     f = params.k * (params.l0 / jnp.sqrt(l2) - 1.0)
     rv = dyn.vpp_vector(x, params)
-    return f * l2 * dyn.cross(rv, r) / jnp.dot(rv, r)
+    return f * l2 * dyn.cross(rv, r) / dyn.dot(rv, r)
 
 
 def swing_torque(x, params: Params, phi_d):

@@ -19,6 +19,16 @@ def cross(a, b):
     return a[0] * b[1] - a[1] * b[0]
 
 
+def dot(a, b):
+    """Planar dot product, written out: the summation order is fixed, so a batched
+    program gives every lane the same bits (a library reduction may reorder)."""
+    return a[0] * b[0] + a[1] * b[1]
+
+
+def norm(a):
+    return jnp.sqrt(a[0] * a[0] + a[1] * a[1])
+
+
 def trunk_axis(theta):
     """Unit trunk axis (hip to CoM) $e = (\\sin\\theta, \\cos\\theta)$."""
     return jnp.stack([jnp.sin(theta), jnp.cos(theta)])
@@ -46,7 +56,7 @@ def leg_rate(x, params: Params):
 
 
 def leg_length(x, params: Params):
-    return jnp.linalg.norm(leg_vector(x, params))
+    return norm(leg_vector(x, params))
 
 
 def leg_angle(x, params: Params):
@@ -74,9 +84,9 @@ def spring_force(x, params: Params, xi, stance):
     In flight the optional damper adds $-b_{leg}\\,\\dot l\\,r_l/l$ (spec section 4).
     """
     r = leg_vector(x, params)
-    l = jnp.linalg.norm(r)
+    l = norm(r)
     f = params.k * ((params.l0 + xi) / l - 1.0)
-    ldot = jnp.dot(r, leg_rate(x, params)) / l
+    ldot = dot(r, leg_rate(x, params)) / l
     damper = jnp.where(stance, 0.0, params.b_leg * ldot / l)
     return (f - damper) * r
 

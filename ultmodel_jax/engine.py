@@ -16,7 +16,9 @@ in the next iteration (same inputs, same result).
 
 Transitions use `hybrid.apply_transition`, the same code as `simulate`. Every lane's
 arithmetic depends only on its own cell, so a cell's result does not depend on the
-batch it runs in (checked bitwise in the tests). Results agree with `simulate` to
+batch it runs in: bitwise the same for any number of lanes >= 2, chunk size, device
+count or process count (checked in the tests). A program with a single lane is
+compiled differently by XLA and differs in the last bits, so sweeps use >= 2 lanes. Results agree with `simulate` to
 solver tolerance, not bitwise: the engine carries the step size across a transition,
 where `diffeqsolve` re-selects it.
 """
@@ -95,8 +97,16 @@ def _event_values(t, x, args):
     return jnp.stack([jnp.asarray(f(t, x, args), jnp.float64) for f in ev.EVENT_FNS])
 
 
+def _rms_norm(x):
+    """RMS norm with a fixed (sequential) summation order; see `dynamics.dot`."""
+    acc = x[0] * x[0]
+    for i in range(1, x.shape[0]):
+        acc = acc + x[i] * x[i]
+    return jnp.sqrt(acc / x.shape[0])
+
+
 def _pid(opts: SolverOptions):
-    return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol)
+    return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol, norm=_rms_norm)
 
 
 def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:

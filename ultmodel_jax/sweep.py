@@ -348,7 +348,10 @@ def steps_to_fall(
     nd = len(jax.local_devices() if devices is None else devices)
     share = -(-spec.n_cells // nd)  # cells per device in all
     per_dev = min(per_dev, share)
-    lanes = min(lanes, per_dev)  # no more lanes than cells to give them
+    # No more lanes than cells to give them, but at least 2: XLA compiles a one-lane
+    # program differently (last-bit differences); from 2 lanes on a cell's result is
+    # bitwise the same in any batch.
+    lanes = max(2, min(lanes, per_dev))
     runner = _Runner(spec, lanes, per_dev, devices)
     n_chunks = -(-spec.n_cells // runner.chunk)
     pid, nproc = jax.process_index(), jax.process_count()

@@ -1,0 +1,175 @@
+"""Steps-to-fall sweeps: the lane-refill engine against `simulate`, batch independence,
+resume after interruption, bad grids, multiple devices and processes.
+
+References: `simulate` (diffrax diffeqsolve per segment) cell by cell: same steps to
+fall and result codes, last apex state within 1e-6 (both at rtol 1e-9; the engine keeps
+the step size across a transition where diffeqsolve re-selects it, so they are not
+bitwise equal).
+
+Batch independence: a cell alone, in batches with other lane counts and chunk sizes,
+or on two devices gives exactly the same steps to fall and result code, and states
+equal to 1e-10 (measured differences are <= 3e-13: last bits that depend on which lane
+of the vectorised program a cell runs in). The same sweep run again, resumed, or split
+over processes (same chunking) gives a byte-identical file.
+"""
+
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import MULTI_STEP_START
+
+import ultmodel_jax as u
+from ultmodel_jax.results import Result
+from ultmodel_jax.sweep import open_sweep, parse_axis, steps_to_fall
+
+P, S = u.Params(c=3800.0), u.Setpoints(2.5, 0.05)
+AXES = {"d_y_c": "-0.02:0.02:3", "d_thetad": "-0.2:0.2:3"}
+KW = dict(state=MULTI_STEP_START, n_steps=10, lanes=4, chunk_per_device=4)
+
+
+@pytest.fixture(scope="module")
+def small():
+    ds, stats = steps_to_fall(AXES, P, S, **KW)
+    return ds, stats
+
+
+def test_sweep_equals_simulate_per_cell(small):
+    ds, stats = small
+    assert ds.steps_to_fall.dims == ("d_y_c", "d_thetad")
+    assert int(ds.steps_to_fall.max()) >= 3  # several steps really happen
+    for i, dy in enumerate(ds.d_y_c.values):
+        for j, dth in enumerate(ds.d_thetad.values):
+            x0 = MULTI_STEP_START.copy()
+            x0[1] += dy
+            x0[9] += dth
+            sim = u.simulate(x0, P, S, n_steps=10)
+            assert int(ds.steps_to_fall[i, j]) == int(sim.steps_completed)
+            assert int(ds.result[i, j]) == int(sim.result)
+            k = int(sim.steps_completed) - (int(sim.result) == Result.COMPLETED)
+            valid = np.asarray(sim.apex.valid)
+            if valid.any():
+                last = np.flatnonzero(valid)[-1]
+                np.testing.assert_allclose(ds.apex_state[i, j].values,
+                                           np.asarray(sim.apex.state[last]), atol=1e-6)
+            assert k >= 0
+    assert 0 < stats.lane_efficiency <= 1
+
+
+def _same_cells(a, b):
+    for name in ("steps_to_fall", "result"):
+        np.testing.assert_array_equal(a[name].values, b[name].values)
+    for name in ("apex_state", "apex_phi_d", "t_end"):
+        np.testing.assert_allclose(a[name].values, b[name].values, rtol=0, atol=1e-10)
+
+
+def test_cell_alone_equals_cell_in_batch(small):
+    ds, _ = small
+    dy, dth = float(ds.d_y_c[2]), float(ds.d_thetad[0])
+    alone, _ = steps_to_fall({"d_y_c": [dy], "d_thetad": [dth]}, P, S, **KW)
+    _same_cells(alone, ds.isel(d_y_c=[2], d_thetad=[0]))
+    for lanes, chunk in [(3, 5), (2, 9)]:
+        big, _ = steps_to_fall(AXES, P, S, state=MULTI_STEP_START, n_steps=10,
+                               lanes=lanes, chunk_per_device=chunk)
+        _same_cells(ds, big)
+    again, _ = steps_to_fall(AXES, P, S, **KW)
+    for name in ("steps_to_fall", "result", "apex_state", "t_end"):  # deterministic
+        np.testing.assert_array_equal(ds[name].values, again[name].values)
+
+
+def test_resume_after_interruption_gives_identical_file(tmp_path):
+    ref = str(tmp_path / "ref.nc")
+    out = str(tmp_path / "run.nc")
+    steps_to_fall(AXES, P, S, out=ref, **KW)
+    with pytest.raises(KeyboardInterrupt):
+        steps_to_fall(AXES, P, S, out=out, _stop_after_chunks=1, **KW)
+    assert not os.path.exists(out)  # a partial run leaves no output file
+    assert os.path.isdir(out + ".parts")
+    with pytest.raises(ValueError, match="not complete"):
+        open_sweep(out)
+    _, stats = steps_to_fall(AXES, P, S, out=out, **KW)
+    assert stats.chunks_resumed == 1 and stats.chunks_run >= 1
+    assert not os.path.exists(out + ".parts")
+    with open(ref, "rb") as f1, open(out, "rb") as f2:
+        assert f1.read() == f2.read()
+    ds = open_sweep(out)
+    assert ds.attrs["complete"] == 1 and ds.attrs["param_c"] == 3800.0
+    assert "solver_rtol" in ds.attrs and "version_jax" in ds.attrs
+    assert list(ds.d_y_c.values) == [-0.02, 0.0, 0.02]
+
+
+def test_resume_refuses_a_different_sweep(tmp_path):
+    out = str(tmp_path / "run.nc")
+    with pytest.raises(KeyboardInterrupt):
+        steps_to_fall(AXES, P, S, out=out, _stop_after_chunks=1, **KW)
+    with pytest.raises(ValueError, match="different sweep"):
+        steps_to_fall(AXES, u.Params(c=3000.0), S, out=out, **KW)
+
+
+@pytest.mark.parametrize("name,spec,words", [
+    ("xd_c_des", "2:7:0", "empty"),
+    ("xd_c_des", "7:2:5", "reversed"),
+    ("xd_c_des", "2:7", "START:STOP:NUM"),
+    ("xd_c_des", "a:b:3", "numbers"),
+    ("foo", "1:2:3", "unknown sweep axis 'foo'"),
+    ("l0_des", "0:1.5:4", "'l0_des' must be in [0, l0)"),
+    ("xd_c_des", [3.0, 2.0], "strictly increasing"),
+    ("xd_c_des", [], "empty"),
+])
+def test_bad_grids_are_clear_errors(name, spec, words):
+    with pytest.raises(ValueError) as info:
+        steps_to_fall({name: spec}, n_steps=1)
+    assert words in str(info.value)
+
+
+def test_parse_axis_forms():
+    np.testing.assert_allclose(parse_axis("K", "0:1:3"), [0, 0.5, 1])
+    np.testing.assert_allclose(parse_axis("K", "0.1,0.2"), [0.1, 0.2])
+    np.testing.assert_allclose(parse_axis("d_y_c", [0.0]), [0.0])
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+SWEEP_ARGS = ["--xd-des", "2.45:2.55:3", "--l0-des", "0.045:0.055:2", "--set", "c=3800",
+              "--state", "[" + ", ".join(repr(float(v)) for v in MULTI_STEP_START) + "]",
+              "--steps", "6", "--lanes", "2", "--chunk", "2", "--json"]
+
+
+def _cli(args, env_extra, **kw):
+    env = dict(os.environ, **env_extra)
+    return subprocess.Popen([sys.executable, "-m", "ultmodel_jax", "sweep", *args],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, **kw)
+
+
+@pytest.mark.slow
+def test_two_devices_and_two_processes_equal_one(tmp_path):
+    one = str(tmp_path / "one.nc")
+    p = _cli(SWEEP_ARGS + ["--out", one],
+             {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+    assert p.wait(timeout=600) == 0, p.stdout.read()
+    two_dev = str(tmp_path / "two_dev.nc")
+    p = _cli(SWEEP_ARGS + ["--out", two_dev],
+             {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert p.wait(timeout=600) == 0, p.stdout.read()
+    multi = str(tmp_path / "multi.nc")
+    port = _free_port()
+    procs = [_cli(SWEEP_ARGS + ["--out", multi, "--coordinator", f"127.0.0.1:{port}",
+                                "--num-processes", "2", "--process-id", str(i)],
+                  {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+             for i in range(2)]
+    for pr in procs:
+        assert pr.wait(timeout=600) == 0, pr.stdout.read()
+    a, b, c = open_sweep(one), open_sweep(two_dev), open_sweep(multi)
+    _same_cells(a, b)
+    for name in ("steps_to_fall", "result", "apex_state", "t_end"):
+        np.testing.assert_array_equal(a[name].values, c[name].values)
+    with open(one, "rb") as f1, open(multi, "rb") as f2:
+        assert f1.read() == f2.read()
