@@ -15,12 +15,14 @@ A lane that crossed an event while the buffer was full simply retries the same s
 in the next iteration (same inputs, same result).
 
 Transitions use `hybrid.apply_transition`, the same code as `simulate`. Every lane's
-arithmetic depends only on its own cell, so a cell's result does not depend on the
-batch it runs in: bitwise the same for any number of lanes >= 2, chunk size, device
-count or process count (checked in the tests). A program with a single lane is
-compiled differently by XLA and differs in the last bits, so sweeps use >= 2 lanes. Results agree with `simulate` to
-solver tolerance, not bitwise: the engine carries the step size across a transition,
-where `diffeqsolve` re-selects it.
+arithmetic depends only on its own cell: steps to fall and result codes do not depend
+on the batch a cell runs in (lane count, chunk size, devices), and the states agree to
+the last few bits (<= 3e-13 measured; the bits can depend on which lane of the
+vectorised program a cell runs in). The same configuration is deterministic, so a
+rerun, a resumed run or a multi-process run gives a byte-identical file. Sweeps use at
+least 2 lanes (a one-lane program is compiled differently). Results agree with
+`simulate` to solver tolerance, not bitwise: the engine carries the step size across a
+transition, where `diffeqsolve` re-selects it.
 """
 
 from __future__ import annotations

@@ -1,0 +1,140 @@
+"""Benchmark of the steps-to-fall sweep engine, with the SciPy reference model measured
+in the same run.
+
+Workload: a basin map of start offsets (d_y_c x d_thetad) around a limit cycle of the
+apex map at c = 3800 Nm/rad (other gains Table I), (xd_c_des, l0_des) = (2.5, 0.05).
+The cycle is found here by Newton from a 4-digit guess; it is mildly unstable (largest
+|multiplier| about 1.31), so cells near it hop for many steps and the rest fall at
+varied steps: long-lived lanes, a mixed grid.
+
+    python sweeps/benchmark.py --preset full --json
+
+prints `us_per_lane_hop` (run time / simulated hops, a hop = one step completed or the
+step a fall ended in), `jit_s`, `run_s`, `lane_efficiency`, `survivor_fraction`,
+`scipy_us_per_lane_hop` (tests/reference_model.py, DOP853 at the same rtol 1e-9 / atol
+1e-10, serial, on a subsample) and `ratio_vs_scipy`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+PRESETS = {  # (cells per axis, steps)
+    "tiny": (8, 20),
+    "small": (16, 100),
+    "full": (64, 100),
+    "gpu": (256, 100),
+}
+GUESS = [1.1359, 0.1122, 0.0475, 0.1132, 0.7324, 1.1006, 1.567, 0.3306, 1.4878]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", choices=PRESETS, default="small")
+    ap.add_argument("--lanes", type=int, default=None, help="lanes per device")
+    ap.add_argument("--scipy-cells", type=int, default=6)
+    ap.add_argument("--half-width", type=float, default=2e-3,
+                    help="offset range +- (m for d_y_c; x100 rad/s for d_thetad)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    from ultmodel_jax.cli import use_all_cpu_cores
+
+    use_all_cpu_cores()
+    import jax
+    import numpy as np
+
+    import ultmodel_jax as u
+    from ultmodel_jax.cycles import newton_fixed_point
+    from ultmodel_jax.results import Result
+    from ultmodel_jax.return_maps import apex_to_state
+    from ultmodel_jax.sweep import steps_to_fall
+
+    n_axis, n_steps = PRESETS[args.preset]
+    gpu = jax.default_backend() != "cpu"
+    lanes = args.lanes or (8192 if gpu else 512)
+    p, s = u.Params(c=3800.0), u.Setpoints(2.5, 0.05)
+
+    t = time.perf_counter()
+    fp = newton_fixed_point(np.array(GUESS), p, s)
+    newton_s = time.perf_counter() - t
+    if not bool(fp.converged):
+        raise SystemExit(f"Newton did not converge (residual {float(fp.residual):.2e})")
+    x_star, phi_star = apex_to_state(fp.z)
+    x_star = np.asarray(x_star)
+    h = args.half_width
+    axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_thetad": f"{-100 * h}:{100 * h}:{n_axis}"}
+    ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
+                           n_steps=n_steps, lanes=lanes, progress=not args.json)
+    sf = ds.steps_to_fall.values
+    survivors = float(np.mean(sf >= n_steps))
+
+    # SciPy reference on a subsample of the same cells (serial, same tolerances)
+    from reference_model import RefParams, simulate_ref
+
+    rp = RefParams(c=3800.0, xd_c_des=2.5, l0_des=0.05)
+    rng = np.random.default_rng(0)
+    flat = rng.choice(sf.size, size=min(args.scipy_cells, sf.size), replace=False)
+    hops, t_ref, agree = 0, 0.0, 0
+    for f in flat:
+        i, j = np.unravel_index(f, sf.shape)
+        x0 = x_star.copy()
+        x0[1] += float(ds.d_y_c[i])
+        x0[9] += float(ds.d_thetad[j])
+        t = time.perf_counter()
+        events, res = simulate_ref(x0, rp, n_steps, phi_d0=float(phi_star), rtol=1e-9,
+                                   atol=1e-10)
+        t_ref += time.perf_counter() - t
+        n_td = sum(e[0] == "touchdown" for e in events)
+        steps = max(n_td - 1, 0)
+        hops += steps + (res != "completed")
+        agree += int(steps == int(sf[i, j]))
+    scipy_us = 1e6 * t_ref / max(hops, 1)
+    d = st.as_dict()
+    out = {
+        "preset": args.preset,
+        "grid": [n_axis, n_axis],
+        "n_steps": n_steps,
+        "cells": int(sf.size),
+        "hops": d["hops"],
+        "us_per_lane_hop": d["us_per_lane_hop"],
+        "jit_s": d["jit_s"],
+        "run_s": d["run_s"],
+        "lane_efficiency": d["lane_efficiency"],
+        "survivor_fraction": survivors,
+        "mean_steps_to_fall": float(sf.mean()),
+        "steps_histogram_deciles": np.percentile(sf, [10, 50, 90]).tolist(),
+        "falls_by_result": {Result(int(c)).label: int(n) for c, n in
+                            zip(*np.unique(ds.result.values, return_counts=True),
+                                strict=True)},
+        "scipy_us_per_lane_hop": scipy_us,
+        "scipy_cells": len(flat),
+        "scipy_steps_agree": f"{agree}/{len(flat)}",
+        "ratio_vs_scipy": scipy_us / d["us_per_lane_hop"],
+        "lanes_per_device": lanes,
+        "devices": d["devices"],
+        "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        "cpu": platform.processor() or platform.machine(),
+        "cycle_max_abs_multiplier": float(np.max(np.abs(np.asarray(fp.multipliers)))),
+        "newton_s": newton_s,
+        "rtol": 1e-9,
+        "atol": 1e-10,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:28s} {v}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,23 @@
+"""The notebooks run top to bottom (small settings: ULTMODEL_NOTEBOOK_QUICK=1)."""
+
+import os
+import pathlib
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in NB.glob("*.ipynb")))
+def test_notebook_executes(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("ULTMODEL_NOTEBOOK_QUICK", "1")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(NB / name, as_version=4)
+    NotebookClient(nb, timeout=900, kernel_name="python3",
+                   resources={"metadata": {"path": str(tmp_path)}}).execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors
+    assert os.path.exists(NB / name)
