@@ -1,11 +1,13 @@
 """Benchmark of the steps-to-fall sweep engine, with the SciPy reference model measured
 in the same run.
 
-Workload: a basin map of start offsets (d_y_c x d_thetad) around a limit cycle of the
-apex map at c = 3800 Nm/rad (other gains Table I), (xd_c_des, l0_des) = (2.5, 0.05).
-The cycle is found here by Newton from a 4-digit guess; it is mildly unstable (largest
-|multiplier| about 1.31), so cells near it hop for many steps and the rest fall at
-varied steps: long-lived lanes, a mixed grid.
+Workload: a basin map of start offsets (initial height d_y_c x forward speed d_xd_c)
+around a stable limit cycle of the apex map with a stiffer swing and a lower VPP
+(c = 3800 Nm/rad, d_VPP = 0.1 m; body and other gains Table I) at (xd_c_des, l0_des) =
+(2.5, 0.05): a slow gait (about 1.02 m/s; largest |multiplier| about 0.77). It was
+found by a multi-start Newton search and is refined here by Newton from a 4-digit
+guess. Cells near it hop all N steps, the others fall at varied steps: long-lived
+lanes, a mixed grid.
 
     python sweeps/benchmark.py --preset full --json
 
@@ -33,16 +35,16 @@ PRESETS = {  # (cells per axis, steps)
     "full": (64, 100),
     "gpu": (256, 100),
 }
-GUESS = [1.1359, 0.1122, 0.0475, 0.1132, 0.7324, 1.1006, 1.567, 0.3306, 1.4878]
+GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", choices=PRESETS, default="small")
     ap.add_argument("--lanes", type=int, default=None, help="lanes per device")
-    ap.add_argument("--scipy-cells", type=int, default=6)
-    ap.add_argument("--half-width", type=float, default=2e-3,
-                    help="offset range +- (m for d_y_c; x100 rad/s for d_thetad)")
+    ap.add_argument("--scipy-cells", type=int, default=4)
+    ap.add_argument("--half-width", type=float, default=0.04,
+                    help="offset range: d_y_c +- W (m), d_xd_c +- 10 W (m/s)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -61,7 +63,7 @@ def main(argv=None):
     n_axis, n_steps = PRESETS[args.preset]
     gpu = jax.default_backend() != "cpu"
     lanes = args.lanes or (8192 if gpu else 512)
-    p, s = u.Params(c=3800.0), u.Setpoints(2.5, 0.05)
+    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
 
     t = time.perf_counter()
     fp = newton_fixed_point(np.array(GUESS), p, s)
@@ -71,7 +73,7 @@ def main(argv=None):
     x_star, phi_star = apex_to_state(fp.z)
     x_star = np.asarray(x_star)
     h = args.half_width
-    axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_thetad": f"{-100 * h}:{100 * h}:{n_axis}"}
+    axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_xd_c": f"{-10 * h}:{10 * h}:{n_axis}"}
     ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
                            n_steps=n_steps, lanes=lanes, progress=not args.json)
     sf = ds.steps_to_fall.values
@@ -80,7 +82,7 @@ def main(argv=None):
     # SciPy reference on a subsample of the same cells (serial, same tolerances)
     from reference_model import RefParams, simulate_ref
 
-    rp = RefParams(c=3800.0, xd_c_des=2.5, l0_des=0.05)
+    rp = RefParams(c=3800.0, d_vpp=0.1, xd_c_des=2.5, l0_des=0.05)
     rng = np.random.default_rng(0)
     flat = rng.choice(sf.size, size=min(args.scipy_cells, sf.size), replace=False)
     hops, t_ref, agree = 0, 0.0, 0
@@ -88,7 +90,7 @@ def main(argv=None):
         i, j = np.unravel_index(f, sf.shape)
         x0 = x_star.copy()
         x0[1] += float(ds.d_y_c[i])
-        x0[9] += float(ds.d_thetad[j])
+        x0[5] += float(ds.d_xd_c[j])
         t = time.perf_counter()
         events, res = simulate_ref(x0, rp, n_steps, phi_d0=float(phi_star), rtol=1e-9,
                                    atol=1e-10)

@@ -239,6 +239,45 @@ def cmd_plot_sweep(args):
     return 0
 
 
+def cmd_fixed_point(args):
+    from .cycles import find_limit_cycle
+    from .return_maps import SECTIONS
+
+    p, s, t = _model(args)
+    kw = {}
+    if args.z0 is not None:
+        try:
+            kw["z0"] = np.asarray(json.loads(args.z0), dtype=float)
+        except (json.JSONDecodeError, TypeError, ValueError):
+            raise CLIError(
+                f"--z0 must be a JSON list of numbers, got {args.z0!r}") from None
+    elif args.start is not None or args.state is not None or args.section != "apex":
+        x0, _ = _state(args, p, s)
+        kw.update(x0=x0, phi_d0=args.phi_d, warmup_steps=args.warmup)
+    else:
+        kw.update(n_starts=args.starts, seed=args.seed)
+    try:
+        cyc = find_limit_cycle(p, s, t, section=args.section, **kw)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    out = cyc.as_json()
+    if args.json:
+        print(json.dumps(out))
+    else:
+        names = SECTIONS[args.section]
+        print(f"{args.section} fixed point ({out['result']}, residual "
+              f"{out['residual']:.2e}, {out['iterations']} Newton steps, period "
+              f"{out['period']:.4f} s):")
+        for n, v in zip(names, out["z"], strict=True):
+            print(f"  {n:10s} {v:+.6f}")
+        print("multipliers |lambda|: " + ", ".join(f"{abs(complex(*m)):.4f}"
+                                              for m in out["multipliers"]))
+        print(f"spectral radius {out['spectral_radius']:.4f}: "
+              f"{'stable' if out['stable'] else 'not stable'} "
+              f"({out['structural_zeros']} multipliers structurally zero)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="ultmodel",
@@ -294,6 +333,24 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--num-processes", type=int, default=None)
     sw.add_argument("--process-id", type=int, default=None)
     sw.set_defaults(func=cmd_sweep)
+
+    fp = sub.add_parser("fixed-point", help="a limit cycle by Newton with the exact "
+                                            "Jacobian, its multipliers and stability")
+    _common(fp)
+    fp.add_argument("--section", choices=("apex", "touchdown", "liftoff"),
+                    default="apex")
+    fp.add_argument("--z0", default=None,
+                    help="initial guess in section coordinates (JSON list)")
+    g = fp.add_mutually_exclusive_group()
+    g.add_argument("--start", choices=START_NAMES, default=None,
+                   help="warm up from a named start instead of a guess")
+    g.add_argument("--state", default=None, help="warm up from a 10-vector state")
+    fp.add_argument("--phi-d", type=float, default=None)
+    fp.add_argument("--warmup", type=int, default=2, help="warm-up steps before Newton")
+    fp.add_argument("--starts", type=int, default=32,
+                    help="multi-start guesses when no guess or start is given")
+    fp.add_argument("--seed", type=int, default=0)
+    fp.set_defaults(func=cmd_fixed_point)
 
     ps = sub.add_parser("plot-sweep", help="the paper's Fig. 'sweep' from a sweep file")
     ps.add_argument("file")

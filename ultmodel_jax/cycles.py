@@ -1,22 +1,48 @@
-"""Limit cycles: fixed points of a return map by Newton's method with the exact
-(forward-mode autodiff) Jacobian through the event-handled solves.
+"""Limit cycles: fixed points `z* = P(z*)` of a return map by Newton's method with the
+exact Jacobian (forward-mode autodiff through the event-handled solves), their Floquet
+multipliers (eigenvalues of `DP(z*)`), and their sensitivities to parameters by the
+implicit function theorem.
 
-A first, minimal version (`newton_fixed_point`); the full stability analysis (multi-
-start search, multipliers, sensitivities, continuation) builds on it.
+- `newton_fixed_point(z0, ...)`: `optimistix.Newton` (Jacobian by `jax.jacfwd`, LU
+  solve by lineax) from one guess;
+- `find_limit_cycle(params, setpoints, z0=... | x0=... | n_starts=...)`: from a guess,
+  from the state after simulating some steps, or by a vmapped multi-start search;
+- `cycle_sensitivity(fp, name, ...)`: `dz*/dp = (I - DP)^{-1} dP/dp` and the
+  multipliers' derivatives `dlambda = u^H (dDP) v / (u^H v)`, with
+  `dDP = D^2P[dz*] + d(DP)/dp` by forward-over-forward autodiff (not by unrolling hops).
 """
 
 from __future__ import annotations
+
+import dataclasses
+import enum
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
-from .params import Params, Setpoints, Thresholds
+from .params import PARAM_NAMES, SETPOINT_NAMES, Params, Setpoints, Thresholds
 from .results import Result
-from .return_maps import return_map
+from .return_maps import SECTIONS, return_map, to_section
 from .solver import SolverOptions
+
+#: number of multipliers that are structurally zero on each section (the touchdown
+#: impact forgets the foot's velocity and height: 3 on the apex section; the other two
+#: sections carry no foot state).
+STRUCTURAL_ZEROS = {"apex": 3, "touchdown": 0, "liftoff": 0}
+
+
+class CycleResult(enum.IntEnum):
+    CONVERGED = 0
+    NOT_CONVERGED = 1  # Newton stopped with |P(z) - z| > tol
+    MAP_FAILED = 2  # the return map itself fails at the last iterate (a fall)
+
+    @property
+    def label(self):
+        return self.name.lower()
 
 
 class FixedPoint(eqx.Module):
@@ -26,19 +52,18 @@ class FixedPoint(eqx.Module):
     jacobian: jnp.ndarray  # DP(z)
     multipliers: jnp.ndarray  # eigenvalues of DP(z), complex
     map_result: jnp.ndarray  # Result of the map at z
-    converged: jnp.ndarray  # bool
+    converged: jnp.ndarray  # bool: residual <= tol and the map completed
+    period: jnp.ndarray  # s, time from section to section
 
 
-@eqx.filter_jit
-def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | None = None,
-                       thresholds: Thresholds | None = None, *, section: str = "apex",
-                       opts: SolverOptions | None = None, tol: float = 1e-11,
-                       max_steps: int = 30) -> FixedPoint:
-    """Solve `P(z) = z` by `optimistix.Newton` (Jacobian by `jax.jacfwd`, LU solve)."""
-    params = Params() if params is None else params
-    setpoints = Setpoints() if setpoints is None else setpoints
-    thresholds = Thresholds() if thresholds is None else thresholds
-    opts = SolverOptions() if opts is None else opts
+def _defaults(params, setpoints, thresholds, opts):
+    return (Params() if params is None else params,
+            Setpoints() if setpoints is None else setpoints,
+            Thresholds() if thresholds is None else thresholds,
+            SolverOptions() if opts is None else opts)
+
+
+def _newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps):
     P = return_map(section)
 
     def F(z, _):
@@ -53,4 +78,212 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
     res = jnp.max(jnp.abs(r.z - z))
     return FixedPoint(z=z, residual=res, iterations=sol.stats["num_steps"], jacobian=J,
                       multipliers=jnp.linalg.eigvals(J), map_result=r.result,
-                      converged=(res <= 1e-10) & (r.result == Result.COMPLETED))
+                      converged=(res <= 10 * tol) & (r.result == Result.COMPLETED),
+                      period=r.period)
+
+
+@eqx.filter_jit
+def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | None = None,
+                       thresholds: Thresholds | None = None, *, section: str = "apex",
+                       opts: SolverOptions | None = None, tol: float = 1e-11,
+                       max_steps: int = 30) -> FixedPoint:
+    """Solve `P(z) = z` by Newton from `z0` (converged: `|P(z) - z| <= 10 tol`)."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    return _newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps)
+
+
+@eqx.filter_jit
+def _multi_newton(Z0, params, setpoints, thresholds, section, opts, tol, max_steps):
+    return jax.vmap(lambda z: _newton(z, params, setpoints, thresholds, section, opts,
+                                      tol, max_steps))(Z0)
+
+
+@dataclasses.dataclass
+class LimitCycle:
+    """A limit cycle (or the best attempt) with its stability verdict."""
+
+    section: str
+    coordinates: tuple
+    z: np.ndarray
+    residual: float
+    iterations: int
+    multipliers: np.ndarray  # complex, sorted by decreasing modulus
+    jacobian: np.ndarray
+    period: float
+    result: CycleResult
+    structural_zeros: int  # multipliers that are 0 by construction on this section
+    tol: float
+
+    @property
+    def spectral_radius(self) -> float:
+        return float(np.max(np.abs(self.multipliers)))
+
+    @property
+    def stable(self) -> bool:
+        return self.result == CycleResult.CONVERGED and self.spectral_radius < 1.0
+
+    def as_json(self) -> dict:
+        return {
+            "section": self.section,
+            "coordinates": list(self.coordinates),
+            "z": [float(v) for v in self.z],
+            "residual": self.residual,
+            "iterations": self.iterations,
+            "multipliers": [[float(m.real), float(m.imag)] for m in self.multipliers],
+            "structural_zeros": self.structural_zeros,
+            "spectral_radius": self.spectral_radius,
+            "jacobian": np.asarray(self.jacobian).tolist(),
+            "period": self.period,
+            "stable": self.stable,
+            "result": self.result.label,
+        }
+
+
+def _to_cycle(fp: FixedPoint, section: str, tol: float) -> LimitCycle:
+    mult = np.asarray(fp.multipliers)
+    mult = mult[np.argsort(-np.abs(mult))]
+    if bool(fp.converged):
+        res = CycleResult.CONVERGED
+    elif int(fp.map_result) != Result.COMPLETED:
+        res = CycleResult.MAP_FAILED
+    else:
+        res = CycleResult.NOT_CONVERGED
+    return LimitCycle(section=section, coordinates=SECTIONS[section],
+                      z=np.asarray(fp.z), residual=float(fp.residual),
+                      iterations=int(fp.iterations), multipliers=mult,
+                      jacobian=np.asarray(fp.jacobian), period=float(fp.period),
+                      result=res, structural_zeros=STRUCTURAL_ZEROS[section], tol=tol)
+
+
+def _guesses(n, params, setpoints, rng):
+    """Random apex-like starts around plausible hopping states (for the multi-start)."""
+    l = float(params.l0) - 0.05
+    out = []
+    for _ in range(n):
+        xd = rng.uniform(0.3, max(float(setpoints.xd_c_des), 0.5) * 1.2)
+        phi = rng.uniform(1.1, 1.5)
+        y_f = rng.uniform(0.02, 0.15)
+        y_c = l * np.sin(phi) + y_f + float(params.d) + rng.uniform(-0.02, 0.05)
+        phi_d = float(params.phi0) + float(params.K) * (float(setpoints.xd_c_des) - xd)
+        out.append(np.array([y_c, 0.9 * l * np.cos(phi), y_f, rng.uniform(-0.2, 0.2),
+                             xd, xd + rng.uniform(-1, 1), rng.uniform(-1, 1),
+                             rng.uniform(-1, 1), phi_d]))
+    return out
+
+
+def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None = None,
+                     thresholds: Thresholds | None = None, *, section: str = "apex",
+                     z0=None, x0=None, phi_d0=None, warmup_steps: int = 3,
+                     n_starts: int = 32, seed: int = 0, tol: float = 1e-11,
+                     max_steps: int = 30, opts: SolverOptions | None = None) -> LimitCycle:
+    """A limit cycle of the return map on `section`.
+
+    Starts: `z0` (section coordinates); else `x0` (a flight state), simulated for
+    `warmup_steps` steps and taken at its last section crossing; else a vmapped
+    multi-start Newton from `n_starts` random apex-like guesses (apex section only),
+    returning the converged cycle with the smallest spectral radius. Converged means
+    `|P(z) - z| <= 10 tol` (default 1e-10)."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    if section not in SECTIONS:
+        raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
+    if z0 is not None:
+        z0 = np.asarray(z0, float)
+        if z0.shape != (len(SECTIONS[section]),) or not np.all(np.isfinite(z0)):
+            raise ValueError(f"z0 must be {len(SECTIONS[section])} finite numbers for "
+                             f"the {section} section, got {z0.tolist()}")
+    elif x0 is not None:
+        from .simulation import simulate
+
+        sim = simulate(x0, params, setpoints, n_steps=warmup_steps, phi_d0=phi_d0,
+                       thresholds=thresholds, opts=opts)
+        ev = {"apex": sim.apex, "touchdown": sim.touchdown, "liftoff": sim.liftoff}[
+            section]
+        valid = np.flatnonzero(np.asarray(ev.valid))
+        if valid.size == 0:
+            raise ValueError(f"the warm-up simulation never reached the {section} "
+                             f"section ({Result(int(sim.result)).label})")
+        k = valid[-1]
+        z0 = np.asarray(to_section(section, jnp.asarray(ev.state[k]), ev.phi_d[k]))
+    else:
+        if section != "apex":
+            raise ValueError("the multi-start search runs on the apex section; give z0 "
+                             "or x0 for the touchdown and lift-off sections")
+        rng = np.random.default_rng(seed)
+        Z0 = jnp.asarray(np.stack(_guesses(n_starts, params, setpoints, rng)))
+        fps = _multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
+                            max_steps)
+        conv = np.asarray(fps.converged)
+        rho = np.max(np.abs(np.asarray(fps.multipliers)), axis=1)
+        if conv.any():
+            i = int(np.flatnonzero(conv)[np.argmin(rho[conv])])
+        else:
+            i = int(np.nanargmin(np.where(np.isfinite(np.asarray(fps.residual)),
+                                          np.asarray(fps.residual), np.inf)))
+        fp = jax.tree_util.tree_map(lambda a: a[i], fps)
+        return _to_cycle(fp, section, tol)
+    fp = newton_fixed_point(z0, params, setpoints, thresholds, section=section, opts=opts,
+                            tol=tol, max_steps=max_steps)
+    return _to_cycle(fp, section, tol)
+
+
+def _replace(params, setpoints, name, value):
+    if name in PARAM_NAMES:
+        return dataclasses.replace(params, **{name: value}), setpoints
+    if name in SETPOINT_NAMES:
+        return params, dataclasses.replace(setpoints, **{name: value})
+    raise ValueError(f"unknown parameter {name!r}; allowed: "
+                     f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
+
+
+@eqx.filter_jit
+def _sensitivity(z, value, name, params, setpoints, thresholds, section, opts):
+    P = return_map(section)
+
+    def Pz(zz, v):
+        p, s = _replace(params, setpoints, name, v)
+        return P(zz, p, s, thresholds, opts).z
+
+    n = z.shape[0]
+    J = jax.jacfwd(Pz, argnums=0)(z, value)
+    dPdp = jax.jacfwd(Pz, argnums=1)(z, value)
+    dz = jnp.linalg.solve(jnp.eye(n) - J, dPdp)
+    # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
+    dJ = jax.jvp(lambda zz, v: jax.jacfwd(Pz, argnums=0)(zz, v), (z, value),
+                 (dz, jnp.ones_like(value)))[1]
+    return J, dz, dJ
+
+
+def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None,
+                      setpoints: Setpoints | None = None,
+                      thresholds: Thresholds | None = None,
+                      opts: SolverOptions | None = None) -> dict:
+    """Derivatives of a converged cycle with respect to one parameter or set-point, by
+    the implicit function theorem at the fixed point.
+
+    Returns `{"dz": dz*/dp, "dmultipliers": dlambda/dp (complex, in the order of
+    cycle.multipliers), "dspectral_radius": d max|lambda| / dp}`. Eigenvalue
+    derivatives use `dlambda = u^H dDP v / (u^H v)` (left/right eigenvectors), valid for
+    simple eigenvalues."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    if cycle.result != CycleResult.CONVERGED:
+        raise ValueError("cycle_sensitivity needs a converged cycle")
+    p0 = {**{n: params for n in PARAM_NAMES}, **{n: setpoints for n in SETPOINT_NAMES}}
+    if name not in p0:
+        raise ValueError(f"unknown parameter {name!r}; allowed: {', '.join(p0)}")
+    value = jnp.asarray(getattr(p0[name], name), jnp.float64)
+    J, dz, dJ = _sensitivity(jnp.asarray(cycle.z), value, name, params, setpoints,
+                             thresholds, cycle.section, opts)
+    J, dJ = np.asarray(J), np.asarray(dJ)
+    lam, V = np.linalg.eig(J)
+    lamL, U = np.linalg.eig(J.T)
+    dlam = np.zeros(len(lam), complex)
+    for i, li in enumerate(lam):
+        j = int(np.argmin(np.abs(lamL - li)))
+        u, v = U[:, j], V[:, i]
+        dlam[i] = (u @ dJ @ v) / (u @ v)
+    order = np.argsort(-np.abs(lam))
+    lam, dlam = lam[order], dlam[order]
+    i = 0
+    drho = float(np.real(np.conj(lam[i]) * dlam[i]) / max(abs(lam[i]), 1e-300))
+    return {"dz": np.asarray(dz), "multipliers": lam, "dmultipliers": dlam,
+            "dspectral_radius": drho}

@@ -272,7 +272,8 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
     """Run every cell of `cells` (leading axis) with `n_lanes` lanes and lane refill.
 
     `event_slots` lanes per iteration get event handling (default `n_lanes // 32`, at
-    least 8: about 1 % of lanes cross an event in a step; an overflow lane retries). Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX."""
+    least 8: about 1 % of lanes cross an event in a step; an overflow lane retries).
+    Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX."""
     n = cells.x0.shape[0]
     E = min(n_lanes, max(8, n_lanes // 32) if event_slots is None else event_slots)
     lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(

@@ -1,0 +1,76 @@
+"""Limit cycles by Newton with the exact Jacobian, multipliers, and parameter
+sensitivities by the implicit function theorem.
+
+References and tolerances:
+- Newton converges to |P(z) - z| <= 1e-10 (the issue's criterion) from a 4-digit guess
+  of a cycle at c = 3800 Nm/rad, (2.5, 0.05), and to the same cycle (1e-8) from a
+  perturbed start state after warm-up steps;
+- three multipliers are structurally zero on the apex section (<= 1e-8 relative);
+- the Jacobian at the fixed point equals central differences (test_jacobians covers
+  the maps; here the spectral radius is checked against a central difference of
+  itself);
+- dz*/dc and d(max|lambda|)/dc by the IFT vs central differences of Newton fixed points
+  at c +- 0.5 Nm/rad: relative error <= 1e-4 (entries > 1e-3 of the largest).
+"""
+
+import numpy as np
+import pytest
+
+import ultmodel_jax as u
+from ultmodel_jax.cycles import CycleResult, cycle_sensitivity, find_limit_cycle
+from ultmodel_jax.return_maps import apex_to_state
+
+P, S = u.Params(c=3800.0), u.Setpoints(2.5, 0.05)
+GUESS = [1.1359, 0.1122, 0.0475, 0.1132, 0.7324, 1.1006, 1.567, 0.3306, 1.4878]
+
+
+@pytest.fixture(scope="module")
+def cycle():
+    return find_limit_cycle(P, S, z0=GUESS)
+
+
+def test_newton_converges_from_guess(cycle):
+    assert cycle.result == CycleResult.CONVERGED
+    assert cycle.residual <= 1e-10
+    assert 1 <= cycle.iterations <= 10
+    lam = np.abs(cycle.multipliers)
+    assert cycle.structural_zeros == 3
+    assert np.all(lam[-3:] <= 1e-8 * lam[0])
+    # this cycle is a slow gait (0.73 m/s for a desired 2.5 m/s) and unstable
+    assert cycle.z[4] == pytest.approx(0.7324, abs=1e-3)
+    assert cycle.spectral_radius > 1.0 and not cycle.stable
+    js = cycle.as_json()
+    assert js["result"] == "converged" and len(js["multipliers"]) == 9
+
+
+def test_newton_from_simulated_state(cycle):
+    x, phi = apex_to_state(cycle.z)
+    x = np.asarray(x).copy()
+    x[1] += 1e-5
+    c2 = find_limit_cycle(P, S, x0=x, phi_d0=float(phi), warmup_steps=2)
+    assert c2.result == CycleResult.CONVERGED
+    np.testing.assert_allclose(c2.z, cycle.z, atol=1e-8)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="z0 must be 9 finite numbers"):
+        find_limit_cycle(P, S, z0=[1.0, 2.0])
+    with pytest.raises(ValueError, match="unknown section"):
+        find_limit_cycle(P, S, section="nope", z0=GUESS)
+
+
+@pytest.mark.slow
+def test_ift_sensitivities_match_finite_differences(cycle):
+    sens = cycle_sensitivity(cycle, "c", P, S)
+    h = 0.5
+    plus = find_limit_cycle(u.Params(c=3800.0 + h), S, z0=cycle.z)
+    minus = find_limit_cycle(u.Params(c=3800.0 - h), S, z0=cycle.z)
+    assert plus.result == minus.result == CycleResult.CONVERGED
+    fd = (plus.z - minus.z) / (2 * h)
+    big = np.abs(fd) > 1e-3 * np.max(np.abs(fd))
+    rel = np.abs(sens["dz"] - fd)[big] / np.abs(fd)[big]
+    assert rel.max() <= 1e-4, rel.max()
+    fd_rho = (plus.spectral_radius - minus.spectral_radius) / (2 * h)
+    assert sens["dspectral_radius"] == pytest.approx(fd_rho, rel=1e-4)
+    np.testing.assert_allclose(np.abs(sens["multipliers"]), np.abs(cycle.multipliers),
+                               rtol=1e-9, atol=1e-12)
