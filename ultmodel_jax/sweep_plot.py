@@ -48,11 +48,16 @@ def plot_sweep(ds, isel: dict | None = None):
                   shading="flat")
     cb = fig.colorbar(mesh, ax=ax)
     cb.set_label(f"steps to fall (cells surviving all {n_steps} steps: orange)")
+    ex, ey = edges(x), edges(y)
     if (xname, yname) == ("xd_c_des", "l0_des"):
         for name, (px, py, m, c) in PAPER_POINTS.items():
+            inside = ex[0] <= px <= ex[-1] and ey[0] <= py <= ey[-1]
             ax.plot(px, py, m, color=c, ms=10, mec="k",
-                    label=f"paper '{name}' ({px}, {py})")
+                    label=f"paper '{name}' ({px}, {py})"
+                          + ("" if inside else ", outside this grid"))
         ax.legend(loc="upper left", fontsize=8)
+    ax.set_xlim(ex[0], ex[-1])
+    ax.set_ylim(ey[0], ey[-1])
 
     def label(n):
         u = ds[n].attrs.get("units", "") if n in ds else ""
