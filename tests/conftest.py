@@ -6,6 +6,7 @@ import sys
 import numpy as np
 
 import ultmodel_jax  # noqa: F401  (enables x64 before any test builds arrays)
+from ultmodel_jax.simulation import event_list  # noqa: F401  (shared helper)
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -15,14 +16,3 @@ sys.path.insert(0, os.path.dirname(__file__))
 MULTI_STEP_START = np.array([0.0, 1.06860388, 0.32491914, 0.05, 0.18930624, 1.86269904,
                              0.0, 1.86269904, 0.0, -1.13173128])
 
-
-def event_list(sim):
-    """Chronological `(kind, t, state, phi_d)` of a `Simulation`'s valid events."""
-    out = []
-    for kind, ev in (("touchdown", sim.touchdown), ("liftoff", sim.liftoff),
-                     ("apex", sim.apex)):
-        for t, x, v, pd in zip(np.asarray(ev.t), np.asarray(ev.state),
-                               np.asarray(ev.valid), np.asarray(ev.phi_d), strict=True):
-            if v:
-                out.append((kind, float(t), x, float(pd)))
-    return sorted(out, key=lambda e: e[1])

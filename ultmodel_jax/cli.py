@@ -99,15 +99,10 @@ def _run(args):
 
 
 def _events_json(sim):
-    out = []
-    for kind, ev in (("touchdown", sim.touchdown), ("liftoff", sim.liftoff),
-                     ("apex", sim.apex)):
-        for tt, x, v, pd in zip(np.asarray(ev.t), np.asarray(ev.state),
-                                np.asarray(ev.valid), np.asarray(ev.phi_d), strict=True):
-            if v:
-                out.append({"kind": kind, "t": float(tt), "state": [float(a) for a in x],
-                            "phi_d": float(pd)})
-    return sorted(out, key=lambda e: e["t"])
+    from .simulation import event_list
+
+    return [{"kind": kind, "t": t, "state": [float(a) for a in x], "phi_d": pd}
+            for kind, t, x, pd in event_list(sim)]
 
 
 def cmd_simulate(args):

@@ -81,6 +81,19 @@ class Simulation(eqx.Module):
     num_segments: jnp.ndarray
 
 
+def event_list(sim: Simulation):
+    """The valid events of a simulation in time order, as host-side
+    `(kind, t, state, phi_d)` tuples with kind "touchdown", "liftoff" or "apex"."""
+    out = []
+    for kind, ev in (("touchdown", sim.touchdown), ("liftoff", sim.liftoff),
+                     ("apex", sim.apex)):
+        for t, x, v, pd in zip(np.asarray(ev.t), np.asarray(ev.state),
+                               np.asarray(ev.valid), np.asarray(ev.phi_d), strict=True):
+            if v:
+                out.append((kind, float(t), x, float(pd)))
+    return sorted(out, key=lambda e: e[1])
+
+
 def default_phi_d(x0, params: Params, setpoints: Setpoints):
     """The first flight's `phi_d`: the touchdown law applied at the initial state."""
     return ctl.angle_of_attack(jnp.asarray(x0)[5], params, setpoints)

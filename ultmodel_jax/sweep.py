@@ -357,6 +357,9 @@ def steps_to_fall(
     pid, nproc = jax.process_index(), jax.process_count()
     stats = SweepStats(devices=runner.nd, processes=nproc)
 
+    if nproc > 1 and out is None:
+        raise ValueError("a multi-process sweep needs out=FILE (chunks are shared "
+                         "through FILE.parts on a shared file system)")
     parts = None
     if out is not None:
         parts = out + ".parts"
@@ -424,9 +427,6 @@ def steps_to_fall(
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices("ultmodel_sweep_chunks_written")
-        if parts is None:
-            raise ValueError("a multi-process sweep needs out=FILE (chunks are shared "
-                             "through FILE.parts on a shared file system)")
         for c in range(n_chunks):
             idx = np.arange(c * runner.chunk, min((c + 1) * runner.chunk, spec.n_cells))
             with np.load(os.path.join(parts, f"chunk_{c:06d}.npz")) as z:
