@@ -74,3 +74,30 @@ def test_ift_sensitivities_match_finite_differences(cycle):
     assert sens["dspectral_radius"] == pytest.approx(fd_rho, rel=1e-4)
     np.testing.assert_allclose(np.abs(sens["multipliers"]), np.abs(cycle.multipliers),
                                rtol=1e-9, atol=1e-12)
+
+
+STABLE_P = u.Params(c=3800.0, d_vpp=0.1)
+STABLE_GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
+
+
+@pytest.mark.slow
+def test_continuation_follows_a_stable_cycle():
+    """A stable cycle (max |lambda| 0.77 at c = 3800, d_VPP = 0.1) followed over xd_c_des
+    2.5 -> 2.52 with the IFT predictor: every point converges (<= 1e-10) in few Newton
+    steps. The cycle is very sensitive to xd_c_des here (d xd_c*/d xd_c_des = 7.5, the
+    IFT tangent, matching a finite difference of Newton fixed points to 1 %); its
+    spectral radius goes 0.770 -> 0.720 (2.51) -> 0.867 (2.52), and the continuation
+    cannot reach 2.55 (Newton fails even with 16 sub-steps: the family ends near there,
+    consistent with the narrow surviving band of the steps-to-fall map)."""
+    from ultmodel_jax.cycles import continue_cycle
+
+    c0 = find_limit_cycle(STABLE_P, S, z0=STABLE_GUESS)
+    assert c0.stable and c0.spectral_radius == pytest.approx(0.770, abs=1e-3)
+    line = continue_cycle(c0, "xd_c_des", [2.51, 2.52], STABLE_P, S)
+    assert len(line) == 2
+    for c in line:
+        assert c.result == CycleResult.CONVERGED and c.residual <= 1e-10
+        assert c.iterations <= 6
+    assert line[0].spectral_radius == pytest.approx(0.7204, abs=2e-3)
+    assert line[1].spectral_radius == pytest.approx(0.8671, abs=2e-3)
+    assert all(c.stable for c in line)

@@ -287,3 +287,68 @@ def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None
     drho = float(np.real(np.conj(lam[i]) * dlam[i]) / max(abs(lam[i]), 1e-300))
     return {"dz": np.asarray(dz), "multipliers": lam, "dmultipliers": dlam,
             "dspectral_radius": drho}
+
+
+@eqx.filter_jit
+def _tangent(z, value, name, params, setpoints, thresholds, section, opts):
+    """IFT tangent of the fixed point, dz*/dp = (I - DP)^{-1} dP/dp."""
+    P = return_map(section)
+
+    def Pz(zz, v):
+        p, s = _replace(params, setpoints, name, v)
+        return P(zz, p, s, thresholds, opts).z
+
+    J = jax.jacfwd(Pz, argnums=0)(z, value)
+    dPdp = jax.jacfwd(Pz, argnums=1)(z, value)
+    return jnp.linalg.solve(jnp.eye(z.shape[0]) - J, dPdp)
+
+
+def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None = None,
+                   setpoints: Setpoints | None = None,
+                   thresholds: Thresholds | None = None,
+                   opts: SolverOptions | None = None, tol: float = 1e-11,
+                   max_halvings: int = 4) -> list:
+    """Follow a converged cycle along `values` of one parameter or set-point (`values`
+    in order, starting next to the value in `params`/`setpoints`). Predictor: the
+    previous fixed point plus its IFT tangent `dz*/dp` times the step; corrector:
+    Newton. A step whose Newton fails is halved (up to `max_halvings` times); the
+    continuation stops at the first value it cannot reach. Returns one `LimitCycle`
+    per value reached (the last one not converged if it stopped)."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    if name not in PARAM_NAMES + SETPOINT_NAMES:
+        raise ValueError(f"unknown parameter {name!r}; allowed: "
+                         f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
+    owner = params if name in PARAM_NAMES else setpoints
+    v_prev = float(getattr(owner, name))
+    z = jnp.asarray(cycle.z)
+    out = []
+
+    def solve(z, v_from, v_to):
+        p0, s0 = _replace(params, setpoints, name, jnp.asarray(v_from, jnp.float64))
+        dz = _tangent(z, jnp.asarray(v_from, jnp.float64), name, p0, s0, thresholds,
+                      cycle.section, opts)
+        p, s = _replace(params, setpoints, name, jnp.asarray(v_to, jnp.float64))
+        fp = newton_fixed_point(z + dz * (v_to - v_from), p, s, thresholds,
+                                section=cycle.section, opts=opts, tol=tol)
+        return _to_cycle(fp, cycle.section, tol)
+
+    for v in np.asarray(values, float):
+        target = float(v)
+        for attempt in range(max_halvings + 1):
+            # walk from v_prev to target in 2**attempt equal sub-steps
+            n_sub = 2**attempt
+            zz, vv, ok = z, v_prev, True
+            for k in range(1, n_sub + 1):
+                vk = v_prev + (target - v_prev) * k / n_sub
+                c = solve(zz, vv, vk)
+                if c.result != CycleResult.CONVERGED:
+                    ok = False
+                    break
+                zz, vv = jnp.asarray(c.z), vk
+            if ok:
+                break
+        out.append(c)
+        if c.result != CycleResult.CONVERGED:
+            break
+        z, v_prev = jnp.asarray(c.z), target
+    return out
