@@ -235,18 +235,28 @@ def _replace(params, setpoints, name, value):
                      f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
 
 
-@eqx.filter_jit
-def _sensitivity(z, value, name, params, setpoints, thresholds, section, opts):
+def _param_map(name, params, setpoints, thresholds, section, opts):
+    """`(z, v) -> P(z)` with parameter `name` set to `v`."""
     P = return_map(section)
 
     def Pz(zz, v):
         p, s = _replace(params, setpoints, name, v)
         return P(zz, p, s, thresholds, opts).z
 
-    n = z.shape[0]
+    return Pz
+
+
+def _ift_tangent(Pz, z, value):
+    """`(DP, dz*/dp)` with `dz*/dp = (I - DP)^{-1} dP/dp` (implicit function theorem)."""
     J = jax.jacfwd(Pz, argnums=0)(z, value)
     dPdp = jax.jacfwd(Pz, argnums=1)(z, value)
-    dz = jnp.linalg.solve(jnp.eye(n) - J, dPdp)
+    return J, jnp.linalg.solve(jnp.eye(z.shape[0]) - J, dPdp)
+
+
+@eqx.filter_jit
+def _sensitivity(z, value, name, params, setpoints, thresholds, section, opts):
+    Pz = _param_map(name, params, setpoints, thresholds, section, opts)
+    J, dz = _ift_tangent(Pz, z, value)
     # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
     dJ = jax.jvp(lambda zz, v: jax.jacfwd(Pz, argnums=0)(zz, v), (z, value),
                  (dz, jnp.ones_like(value)))[1]
@@ -283,24 +293,17 @@ def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None
         dlam[i] = (u @ dJ @ v) / (u @ v)
     order = np.argsort(-np.abs(lam))
     lam, dlam = lam[order], dlam[order]
-    i = 0
-    drho = float(np.real(np.conj(lam[i]) * dlam[i]) / max(abs(lam[i]), 1e-300))
+    # d|lambda_0|/dp for the largest multiplier (the spectral radius)
+    drho = float(np.real(np.conj(lam[0]) * dlam[0]) / max(abs(lam[0]), 1e-300))
     return {"dz": np.asarray(dz), "multipliers": lam, "dmultipliers": dlam,
             "dspectral_radius": drho}
 
 
 @eqx.filter_jit
 def _tangent(z, value, name, params, setpoints, thresholds, section, opts):
-    """IFT tangent of the fixed point, dz*/dp = (I - DP)^{-1} dP/dp."""
-    P = return_map(section)
-
-    def Pz(zz, v):
-        p, s = _replace(params, setpoints, name, v)
-        return P(zz, p, s, thresholds, opts).z
-
-    J = jax.jacfwd(Pz, argnums=0)(z, value)
-    dPdp = jax.jacfwd(Pz, argnums=1)(z, value)
-    return jnp.linalg.solve(jnp.eye(z.shape[0]) - J, dPdp)
+    """IFT tangent of the fixed point, dz*/dp."""
+    Pz = _param_map(name, params, setpoints, thresholds, section, opts)
+    return _ift_tangent(Pz, z, value)[1]
 
 
 def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None = None,
