@@ -27,8 +27,6 @@ transition, where `diffeqsolve` re-selects it.
 
 from __future__ import annotations
 
-import functools
-
 import diffrax
 import equinox as eqx
 import jax
@@ -92,7 +90,7 @@ class Lane(eqx.Module):
 
 
 def _args(hs: HybridState, p, s, th):
-    return (p, s, hs.phi_d, hs.stance, hs.apex_enabled, th)
+    return ev.segment_args(p, s, hs.phi_d, hs.stance, hs.apex_enabled, th)
 
 
 def _event_values(t, x, args):
@@ -331,9 +329,3 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
 
     _, out, _, stats = jax.lax.while_loop(cond, body, (lanes, out0, head0, stats0))
     return out, stats
-
-
-@functools.partial(jax.jit, static_argnames=("n_steps", "n_lanes", "opts", "event_slots"))
-def run_pool_jit(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
-                 event_slots: int | None = None):
-    return run_pool(cells, n_steps, n_lanes, opts, event_slots)

@@ -18,6 +18,12 @@ EV_NONE = -1
 EV_LIFTOFF, EV_TOUCHDOWN, EV_APEX, EV_TRUNK_LOW, EV_HIP, EV_TILT = range(6)
 
 
+def segment_args(params, setpoints, phi_d, stance, apex_enabled, thresholds):
+    """The `args` of a segment solve (vector field and event functions): the one place
+    that fixes their order; `controller.vector_field` reads the first four."""
+    return (params, setpoints, phi_d, stance, apex_enabled, thresholds)
+
+
 def _unpack(args):
     params, setpoints, phi_d, stance, apex_enabled, thresholds = args
     return params, setpoints, phi_d, stance, apex_enabled, thresholds

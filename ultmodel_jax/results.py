@@ -63,7 +63,3 @@ _MESSAGES = {
 }
 
 RESULT_LABELS = {int(r): r.label for r in Result}
-
-
-def describe(code) -> str:
-    return Result(int(code)).label

@@ -75,8 +75,8 @@ def solve_segment(x0, t0, t1, phi_d, stance, apex_enabled, params, setpoints,
         root_finder=optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
         direction=ev.EVENT_DIRECTIONS,
     )
-    args = (params, setpoints, phi_d, jnp.asarray(stance), jnp.asarray(apex_enabled),
-            thresholds)
+    args = ev.segment_args(params, setpoints, phi_d, jnp.asarray(stance),
+                           jnp.asarray(apex_enabled), thresholds)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(ctl.vector_field),
         opts.solver,
