@@ -2,11 +2,21 @@
 
 import os
 import sys
+import tempfile
 
-import numpy as np
+# One persistent XLA compilation cache for the whole run, shared with the subprocesses
+# and notebook kernels the tests start (they inherit the environment): the same
+# programs (return maps, their Jacobians, the tuning objective) are compiled once.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      tempfile.mkdtemp(prefix="ultmodel-jax-cache-"))
 
-import ultmodel_jax  # noqa: F401  (enables x64 before any test builds arrays)
-from ultmodel_jax.simulation import event_list  # noqa: F401  (shared helper)
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+import ultmodel_jax  # noqa: F401, E402  (enables x64 before any test builds arrays)
+from ultmodel_jax.simulation import event_list  # noqa: F401, E402  (shared helper)
 
 sys.path.insert(0, os.path.dirname(__file__))
 

@@ -273,6 +273,112 @@ def cmd_fixed_point(args):
     return 0
 
 
+def _survival(z, p, s, t, steps, fraction):
+    from .results import Result
+    from .tuning import perturbed_survival
+
+    sim = perturbed_survival(z, p, s, t, fraction=fraction, n_steps=steps)
+    return {"steps": int(sim.steps_completed), "result": Result(int(sim.result)).label}
+
+
+def cmd_tune(args):
+    from .cycles import find_cycles
+    from .tuning import Objective, tune_gains
+
+    p, s, t = _model(args)
+    gains = tuple(g.strip() for g in args.gains.split(",") if g.strip())
+    try:
+        objective = Objective.parse(args.objective, perturbation=args.perturbation)
+        if args.z0 is not None:
+            try:
+                z0 = np.asarray(json.loads(args.z0), dtype=float)
+            except (json.JSONDecodeError, TypeError, ValueError):
+                raise CLIError(
+                    f"--z0 must be a JSON list of numbers, got {args.z0!r}") from None
+        else:
+            if args.section != "apex":
+                raise CLIError("without --z0 the cycle search runs on the apex section; "
+                               "give --z0 for the touchdown and lift-off sections")
+            found = find_cycles(p, s, t, n_starts=args.starts, seed=args.seed)
+            if not found:
+                raise CLIError(f"no cycle found at xd_c_des={float(s.xd_c_des)}, "
+                               f"l0_des={float(s.l0_des)} by {args.starts} starts; "
+                               f"give --z0")
+            z0 = found[0].z  # the least unstable
+
+        def progress(st):
+            if not args.json:
+                print(f"  {st.iteration:4d} {st.reason:40.40s} objective "
+                      f"{st.objective:9.4f}  max|lambda| {st.spectral_radius:7.4f}  "
+                      f"speed {st.speed:6.3f}", flush=True)
+
+        res = tune_gains(p, s, t, z0=z0, gains=gains, objective=objective,
+                         section=args.section, iterations=args.iterations,
+                         max_iterations=args.max_iterations,
+                         learning_rate=args.learning_rate,
+                         target_radius=args.target_radius, progress=progress)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    out = res.as_json()
+    if args.check_steps > 0 and args.section == "apex":
+        out["check"] = {
+            "perturbation": args.perturbation, "n_steps": args.check_steps,
+            "before": _survival(res.cycle_before.z, p, s, t, args.check_steps,
+                                args.perturbation),
+            "after": _survival(res.cycle_after.z, res.params, res.setpoints, t,
+                               args.check_steps, args.perturbation)}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"tuned {', '.join(gains)} on the {args.section} section: "
+              f"{out['stop_reason']} after {out['iterations']} steps "
+              f"({out['rejected_steps']} rejected), {out['seconds']:.0f} s")
+        for n in gains:
+            print(f"  {n:8s} {out['gains_before'][n]:12.5g} -> "
+                  f"{out['gains_after'][n]:12.5g}")
+        print(f"max |lambda| {out['spectral_radius_before']:.4f} -> "
+              f"{out['spectral_radius_after']:.4f}; mean speed "
+              f"{out['speed_before']:.3f} -> {out['speed_after']:.3f} m/s "
+              f"(desired {float(s.xd_c_des):.3f})")
+        if "check" in out:
+            c = out["check"]
+            print(f"{c['n_steps']}-step simulation from the apex lowered by "
+                  f"{100 * c['perturbation']:.1f} %: before {c['before']['steps']} "
+                  f"steps ({c['before']['result']}), after {c['after']['steps']} steps "
+                  f"({c['after']['result']})")
+    return 0
+
+
+def cmd_figures(args):
+    from .figures import Settings, make_figures
+
+    settings = Settings.quick() if args.quick else Settings()
+    if args.starts is not None:
+        settings.n_starts = args.starts
+    tuned = None
+    if args.tuned is not None:
+        try:
+            with open(args.tuned) as f:
+                d = json.load(f)
+            p, s, _ = _model(argparse.Namespace(
+                set=[f"{k}={v}" for k, v in d["values_after"].items()], xd_des=None,
+                l0_des=None))
+            tuned = {"params": p, "setpoints": s, "z": np.asarray(d["z_after"]),
+                     "label": f"tuned gains at ({float(s.xd_c_des):g}, "
+                              f"{float(s.l0_des):g})"}
+        except (OSError, KeyError, json.JSONDecodeError) as e:
+            raise CLIError(f"--tuned {args.tuned}: not a `ultmodel tune --json` output "
+                           f"({e})") from None
+    rep = make_figures(args.out, settings, tuned=tuned,
+                       log=(lambda m: None) if args.json else print)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        with open(os.path.join(args.out, "report.txt")) as f:
+            print(f.read())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="ultmodel",
@@ -346,6 +452,48 @@ def build_parser() -> argparse.ArgumentParser:
                     help="multi-start guesses when no guess or start is given")
     fp.add_argument("--seed", type=int, default=0)
     fp.set_defaults(func=cmd_fixed_point)
+
+    tp = sub.add_parser("tune", help="tune controller gains by gradient through the "
+                                     "limit cycle (optax, IFT)")
+    _common(tp)
+    tp.add_argument("--section", choices=("apex", "touchdown", "liftoff"),
+                    default="apex")
+    tp.add_argument("--gains", default="c,b,K,phi0,d_vpp",
+                    help="comma-separated names to tune (gains c,b,K,phi0,d_vpp,b_leg "
+                         "and set-points xd_c_des,l0_des), default c,b,K,phi0,d_vpp")
+    tp.add_argument("--objective", default="stability,speed=10,margin=0.1",
+                    help="weighted terms stability, speed, robustness, margin, fold, e.g. "
+                         "'stability,speed=10' (default stability,speed=10,margin=0.1)")
+    tp.add_argument("--iterations", type=int, default=None,
+                    help="optimiser steps; default: until max|lambda| <= "
+                         "--target-radius (and the speed within 2 %% when tracked)")
+    tp.add_argument("--max-iterations", type=int, default=300)
+    tp.add_argument("--learning-rate", type=float, default=0.05,
+                    help="Adam step size in the log/logit variables (relative change)")
+    tp.add_argument("--target-radius", type=float, default=0.9)
+    tp.add_argument("--perturbation", type=float, default=0.075,
+                    help="apex height lowering of the robustness term and the check")
+    tp.add_argument("--check-steps", type=int, default=100,
+                    help="simulate this many steps from the perturbed apex before and "
+                         "after (0: skip)")
+    tp.add_argument("--z0", default=None, help="cycle guess (JSON list); default: "
+                                               "multi-start search")
+    tp.add_argument("--starts", type=int, default=64,
+                    help="multi-start Newton guesses when no --z0 is given")
+    tp.add_argument("--seed", type=int, default=0)
+    tp.set_defaults(func=cmd_tune)
+
+    fg = sub.add_parser("figures", help="regenerate the paper's figures for this model, "
+                                        "with a paper-vs-model report")
+    fg.add_argument("--out", required=True, help="output directory")
+    fg.add_argument("--quick", action="store_true",
+                    help="small grids and few steps (a smoke test, not the figures)")
+    fg.add_argument("--starts", type=int, default=None,
+                    help="multi-start Newton guesses per paper set-point (default 64)")
+    fg.add_argument("--tuned", default=None,
+                    help="a `ultmodel tune --json` output to add as a tuned cycle")
+    fg.add_argument("--json", action="store_true", help="print the report as JSON")
+    fg.set_defaults(func=cmd_figures)
 
     ps = sub.add_parser("plot-sweep", help="the paper's Fig. 'sweep' from a sweep file")
     ps.add_argument("file")

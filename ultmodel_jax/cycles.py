@@ -355,3 +355,126 @@ def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None =
             break
         z, v_prev = jnp.asarray(c.z), target
     return out
+
+
+def continue_grid(cycle: LimitCycle, xd_values, l0_values, params: Params | None = None,
+                  setpoints: Setpoints | None = None,
+                  thresholds: Thresholds | None = None,
+                  opts: SolverOptions | None = None, tol: float = 1e-11):
+    """Follow a converged cycle over the `(xd_c_des, l0_des)` grid.
+
+    The cycle (computed at `setpoints`) is first continued to the nearest grid point,
+    then along `l0_des` through that point's column (both ways), then from each column
+    point along `xd_c_des` (both ways), each leg by `continue_cycle` (IFT predictor,
+    Newton corrector, step halving); a leg stops where the family is lost (a fold, a
+    fall in the cycle or a jump). Returns an `xarray.Dataset` over `(xd_c_des, l0_des)`
+    with `spectral_radius` (NaN where no cycle was reached), `stable`, `converged`,
+    `period` and the fixed point `z` (section coordinates)."""
+    import xarray as xr
+
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    if cycle.result != CycleResult.CONVERGED:
+        raise ValueError("continue_grid needs a converged cycle")
+    xs = np.asarray(xd_values, float)
+    ls = np.asarray(l0_values, float)
+    for name, a in (("xd_values", xs), ("l0_values", ls)):
+        if a.ndim != 1 or a.size == 0 or not np.all(np.diff(a) > 0):
+            raise ValueError(f"{name} must be a non-empty increasing 1-D sequence")
+    n = len(cycle.z)
+    Z = np.full((len(xs), len(ls), n), np.nan)
+    R = np.full((len(xs), len(ls)), np.nan)
+    T = np.full((len(xs), len(ls)), np.nan)
+
+    def put(i, j, c):
+        if c.result == CycleResult.CONVERGED:
+            Z[i, j], R[i, j], T[i, j] = c.z, c.spectral_radius, c.period
+            return True
+        return False
+
+    def sp(xd, l0):
+        return dataclasses.replace(setpoints, xd_c_des=jnp.asarray(xd, jnp.float64),
+                                   l0_des=jnp.asarray(l0, jnp.float64))
+
+    def leg(c, name, values, s):
+        """Continue `c` (at set-points `s`) along `name` over `values`."""
+        if len(values) == 0:
+            return []
+        return continue_cycle(c, name, values, params, s, thresholds, opts, tol=tol)
+
+    i0 = int(np.argmin(np.abs(xs - float(setpoints.xd_c_des))))
+    j0 = int(np.argmin(np.abs(ls - float(setpoints.l0_des))))
+    c = cycle
+    s = setpoints
+    for name, target in (("xd_c_des", xs[i0]), ("l0_des", ls[j0])):
+        if float(getattr(s, name)) != target:
+            got = leg(c, name, [target], s)
+            if not got or got[-1].result != CycleResult.CONVERGED:
+                raise ValueError(f"the cycle could not be continued to the grid point "
+                                 f"{name} = {target:g}")
+            c = got[-1]
+        s = sp(target if name == "xd_c_des" else s.xd_c_des,
+               target if name == "l0_des" else s.l0_des)
+    put(i0, j0, c)
+    column = {j0: c}
+    for js in (range(j0 + 1, len(ls)), range(j0 - 1, -1, -1)):
+        js = list(js)
+        for j, cj in zip(js, leg(c, "l0_des", ls[js], sp(xs[i0], ls[j0])), strict=False):
+            if put(i0, j, cj):
+                column[j] = cj
+    for j, cj in column.items():
+        for is_ in (range(i0 + 1, len(xs)), range(i0 - 1, -1, -1)):
+            is_ = list(is_)
+            for i, ci in zip(is_, leg(cj, "xd_c_des", xs[is_], sp(xs[i0], ls[j])),
+                             strict=False):
+                put(i, j, ci)
+    ok = np.isfinite(R)
+    return xr.Dataset(
+        {"spectral_radius": (("xd_c_des", "l0_des"), R),
+         "converged": (("xd_c_des", "l0_des"), ok),
+         "stable": (("xd_c_des", "l0_des"), ok & (np.nan_to_num(R, nan=np.inf) < 1)),
+         "period": (("xd_c_des", "l0_des"), T),
+         "z": (("xd_c_des", "l0_des", "coordinate"), Z)},
+        coords={"xd_c_des": ("xd_c_des", xs, {"units": "m/s"}),
+                "l0_des": ("l0_des", ls, {"units": "m"}),
+                "coordinate": list(SECTIONS[cycle.section])},
+        attrs={"section": cycle.section, "start_xd_c_des": float(setpoints.xd_c_des),
+               "start_l0_des": float(setpoints.l0_des)})
+
+
+def _wide_guesses(n, params, setpoints, rng):
+    """Apex-like guesses over a wide range of speeds (1 m/s to 1.1 xd_c_des), leg
+    lengths near the swing rest length `l0 - l0_des`, foot heights and rates."""
+    xd_des, l0d = float(setpoints.xd_c_des), float(setpoints.l0_des)
+    out = []
+    for _ in range(n):
+        v = rng.uniform(1.0, max(1.1 * xd_des, 1.5))
+        l = float(params.l0) - l0d + rng.uniform(-0.04, 0.03)
+        phi = rng.uniform(1.1, 1.5)
+        y_f = rng.uniform(0.0, 0.15)
+        phi_d = float(params.phi0) + float(params.K) * (xd_des - v)
+        out.append([l * np.sin(phi) + y_f + float(params.d) + rng.uniform(-0.02, 0.05),
+                    0.9 * l * np.cos(phi), y_f, rng.uniform(-0.2, 0.2), v,
+                    v + rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-2, 2),
+                    phi_d])
+    return np.asarray(out)
+
+
+def find_cycles(params: Params | None = None, setpoints: Setpoints | None = None,
+                thresholds: Thresholds | None = None, *, n_starts: int = 64,
+                seed: int = 0, guesses=(), tol: float = 1e-11, max_steps: int = 30,
+                opts: SolverOptions | None = None) -> list:
+    """All distinct converged apex cycles a vmapped multi-start Newton finds from
+    `n_starts` wide random guesses (plus any given `guesses`), sorted by spectral
+    radius (may be empty)."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    Z0 = _wide_guesses(n_starts, params, setpoints, np.random.default_rng(seed))
+    if len(guesses):
+        Z0 = np.concatenate([np.asarray(guesses, float).reshape(-1, 9), Z0])
+    Z0 = jnp.asarray(Z0)
+    fps = _multi_newton(Z0, params, setpoints, thresholds, "apex", opts, tol, max_steps)
+    out = []
+    for i in np.flatnonzero(np.asarray(fps.converged)):
+        c = _to_cycle(jax.tree_util.tree_map(lambda a, i=i: a[i], fps), "apex", tol)
+        if all(np.max(np.abs(c.z - o.z)) > 1e-6 for o in out):
+            out.append(c)
+    return sorted(out, key=lambda c: c.spectral_radius)

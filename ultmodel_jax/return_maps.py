@@ -46,6 +46,8 @@ class MapResult(eqx.Module):
     period: jnp.ndarray  # s, time of flight from section to section
     x: jnp.ndarray  # (10,) full state at the return (x_c absolute, from x_c = 0)
     phi_d: jnp.ndarray  # rad, controller memory at the return
+    x_liftoff: jnp.ndarray  # (10,) state at the cycle's lift-off (its first one)
+    phi_d_liftoff: jnp.ndarray  # rad, phi_d of the swing after that lift-off
 
 
 # ----------------------------------------------------------------- coordinates
@@ -108,10 +110,10 @@ def _defaults(params, setpoints, thresholds, opts):
             SolverOptions() if opts is None else opts)
 
 
-def _finish(hs: HybridState, ok, z):
+def _finish(hs: HybridState, ok, z, lo: HybridState):
     result = jnp.where(hs.done, hs.code, jnp.where(ok, Result.COMPLETED, Result.NO_APEX))
     return MapResult(z=z, result=result.astype(jnp.int32), period=hs.t, x=hs.x,
-                     phi_d=hs.phi_d)
+                     phi_d=hs.phi_d, x_liftoff=lo.x, phi_d_liftoff=lo.phi_d)
 
 
 def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
@@ -121,8 +123,9 @@ def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapR
     hs = flight_start(x, 0.0, phi_d)
     hs, _ = advance(hs, params, setpoints, thresholds, opts)  # touchdown
     hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
+    lo = hs
     hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex (or touchdown)
-    return _finish(hs, kind == KIND_APEX, state_to_apex(hs.x, hs.phi_d))
+    return _finish(hs, kind == KIND_APEX, state_to_apex(hs.x, hs.phi_d), lo)
 
 
 def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
@@ -131,9 +134,10 @@ def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) ->
     x, phi_d = touchdown_to_state(z, params, setpoints)
     hs = stance_start(x, 0.0, phi_d)
     hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
+    lo = hs
     hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex or touchdown
     hs, _ = _advance_if(hs, kind == KIND_APEX, params, setpoints, thresholds, opts)
-    return _finish(hs, jnp.asarray(True), state_to_touchdown(hs.x))
+    return _finish(hs, jnp.asarray(True), state_to_touchdown(hs.x), lo)
 
 
 def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
@@ -144,10 +148,11 @@ def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> M
     bad = ~jnp.isfinite(x[0])  # hip higher than l0 above the foot: no such lift-off
     hs = eqx.tree_at(lambda h: (h.done, h.code), hs,
                      (bad, jnp.where(bad, Result.INVALID_START, hs.code).astype(jnp.int32)))
+    lo = hs
     hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex or touchdown
     hs, _ = _advance_if(hs, kind == KIND_APEX, params, setpoints, thresholds, opts)
     hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
-    return _finish(hs, jnp.asarray(True), state_to_liftoff(hs.x, hs.phi_d))
+    return _finish(hs, jnp.asarray(True), state_to_liftoff(hs.x, hs.phi_d), lo)
 
 
 MAPS = {"apex": apex_map, "touchdown": touchdown_map, "liftoff": liftoff_map}

@@ -1,0 +1,36 @@
+"""`ultmodel figures --quick`: every figure file and a paper-vs-model report whose numbers
+agree with the package computed independently here."""
+
+import json
+
+import numpy as np
+import pytest
+
+import ultmodel_jax as u
+from ultmodel_jax.cli import main
+from ultmodel_jax.cycles import find_limit_cycle
+from ultmodel_jax.figures import STABLE_GUESS
+
+FILES = ("gait.png", "sweep.png", "sweep_stable.png", "fixed_points.png",
+         "perturbation.png", "poincare.png", "report.txt", "report.json")
+
+
+@pytest.mark.slow
+def test_figures_quick(tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert main(["figures", "--quick", "--out", str(out), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    for f in FILES:
+        assert (out / f).stat().st_size > 1000, f
+    claims = rep["claims"]
+    assert len(claims) == 7
+    assert all(c["paper"] and c["model"] for c in claims)
+    # the report's stable-cycle numbers are the package's
+    c = find_limit_cycle(u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05),
+                         z0=STABLE_GUESS)
+    poincare = claims[-1]["model"]
+    assert f"(cycle {c.z[4]:.3f})" in poincare
+    assert json.loads((out / "report.json").read_text()) == rep
+    text = (out / "report.txt").read_text()
+    assert "paper: both stable" in text
+    assert np.isfinite(rep["seconds"])

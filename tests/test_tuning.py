@@ -1,0 +1,179 @@
+"""Gain tuning through the limit cycle.
+
+References and tolerances:
+- the gradient of the tuning objective (every term: stability surrogate, speed,
+  robustness, lift-off margin), taken by forward-mode autodiff through the IFT fixed
+  point, equals Richardson-extrapolated central differences of the objective with Newton
+  re-solved at every perturbed gain set (h = 1e-4, 5e-5 in the log/logit variables):
+  relative error <= 1e-5 per component (plain central differences at h = 1e-4 are off
+  by 2e-4, converging to the AD value as h^2);
+- the IFT tangent dz*/du equals the same differences of Newton fixed points;
+- Gelfand's surrogate is an upper bound of the spectral radius and converges to it;
+- a rejected step never changes the gains or the cycle: after forced rejections the
+  returned cycle is a fixed point of the returned gains (re-solved independently).
+"""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ultmodel_jax as u
+from ultmodel_jax import tuning as tn
+from ultmodel_jax.cycles import find_limit_cycle
+
+P = u.Params(c=3800.0, d_vpp=0.1)
+S = u.Setpoints(2.5, 0.05)
+GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
+GAINS = ("c", "b", "K", "phi0", "d_vpp")
+# every term on (the compiled program depends only on which terms are on, not on the
+# weights, so every test here and the CLI test share one compilation)
+OB_ALL = tn.Objective.parse("stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
+                            perturbation=0.01)
+# the same structure weighted for stability alone (robustness weight 0 would drop the
+# term and change the program, so it stays on with a tiny weight)
+OB = tn.Objective.parse("stability,robustness=1e-9,margin=0.1,fold=0.1",
+                        perturbation=0.01)
+
+
+@pytest.fixture(scope="module")
+def cycle():
+    c = find_limit_cycle(P, S, z0=GUESS)
+    assert c.stable
+    return c
+
+
+def test_gelfand_bounds_and_converges():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        J = rng.normal(size=(6, 6)) * rng.uniform(0.1, 3)
+        rho = np.max(np.abs(np.linalg.eigvals(J)))
+        g5 = float(tn.gelfand_radius(jnp.asarray(J), 5))
+        g8 = float(tn.gelfand_radius(jnp.asarray(J), 8))
+        assert rho <= g8 * (1 + 1e-12) <= g5 * (1 + 1e-9)
+        assert g8 == pytest.approx(rho, rel=0.05)
+    # a defective-free diagonal matrix: surrogate = radius up to the n^(1/2k) factor
+    g = float(tn.gelfand_radius(jnp.diag(jnp.array([0.5, -0.9, 0.1])), 5))
+    assert 0.9 <= g <= 0.9 * 3 ** (1 / 64) + 1e-12
+
+
+def _richardson(f, u0, h):
+    """Central differences at h and h/2, extrapolated: error O(h^4)."""
+    cols = []
+    for i in range(len(u0)):
+        d = []
+        for hh in (h, h / 2):
+            e = np.zeros(len(u0))
+            e[i] = hh
+            d.append((np.asarray(f(u0 + e)) - np.asarray(f(u0 - e))) / (2 * hh))
+        cols.append((4 * d[1] - d[0]) / 3)
+    return np.stack(cols, axis=-1)
+
+
+def test_objective_gradient_matches_finite_differences(cycle):
+    prob = tn.make_problem(P, S, gains=GAINS, objective=OB_ALL)
+    u0 = np.zeros(len(GAINS))
+    aux, grad, dz = tn._value_and_grad(prob, jnp.asarray(u0), jnp.asarray(cycle.z))
+    assert float(aux["residual"]) <= 1e-10
+    assert np.isfinite(float(aux["contraction"]))
+    assert float(aux["liftoff_acceleration"]) > 0
+    assert np.isfinite(float(aux["fold"]))
+    # the parts are what they claim: radius bound and speed of the cycle
+    rho = np.max(np.abs(np.linalg.eigvals(np.asarray(aux["jacobian"]))))
+    assert rho <= float(aux["gelfand"]) <= 1.5 * rho
+    assert rho == pytest.approx(cycle.spectral_radius, rel=1e-8)
+
+    def obj(uu):  # (the same compiled program; its aux holds the objective value)
+        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0]["total"]
+
+    def zstar(uu):
+        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0]["z"]
+
+    h = 1e-4
+    fd = _richardson(obj, u0, h)
+    g = np.asarray(grad)
+    assert np.all(np.abs(g) > 1e-3)  # every gain matters here
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))
+    fdz = _richardson(zstar, u0, h)
+    dz = np.asarray(dz)
+    np.testing.assert_allclose(dz, fdz, rtol=1e-5, atol=1e-6 * np.max(np.abs(dz)))
+
+
+def test_reparametrisation_keeps_ranges():
+    names = ("c", "phi0", "l0_des", "b_leg")
+    p, s = u.Params(b_leg=0.0), u.Setpoints(5.0, 0.087)
+    ref = tn._ref_values(names, p, s)
+    v0 = tn._values(jnp.zeros(4), names, ref, p)
+    assert float(v0["c"]) == pytest.approx(1900.0)
+    assert float(v0["phi0"]) == pytest.approx(math.radians(70.0))
+    assert float(v0["l0_des"]) == pytest.approx(0.087)
+    assert float(v0["b_leg"]) == tn.ZERO_START["b_leg"]
+    for big in (-40.0, 40.0):
+        v = tn._values(jnp.full(4, big), names, ref, p)
+        assert float(v["c"]) >= 0 and float(v["b_leg"]) >= 0
+        assert 0 <= float(v["phi0"]) <= math.pi / 2
+        assert 0 <= float(v["l0_des"]) <= 1.0
+
+
+def test_rejected_steps_keep_the_last_cycle(cycle):
+    # a huge step size: trial steps lose the cycle and are rejected, then recover
+    res = tn.tune_gains(P, S, z0=cycle.z, gains=GAINS, learning_rate=3.0, iterations=3,
+                        objective=OB_ALL)
+    assert any(not h.accepted for h in res.history)
+    assert all(h.reason.startswith("rejected") for h in res.history if not h.accepted)
+    assert all(np.isnan(h.spectral_radius) for h in res.history
+               if h.reason.startswith("rejected: Newton"))
+    again = find_limit_cycle(res.params, res.setpoints, z0=res.cycle_after.z)
+    assert again.residual <= 1e-10
+    np.testing.assert_allclose(again.z, res.cycle_after.z, atol=1e-9)
+    assert again.spectral_radius == pytest.approx(res.cycle_after.spectral_radius,
+                                                  rel=1e-7)
+    for n in GAINS:
+        assert float(getattr(res.params, n)) == pytest.approx(res.values_after[n])
+
+
+def test_tuning_lowers_the_radius(cycle):
+    res = tn.tune_gains(P, S, z0=cycle.z, gains=GAINS, iterations=4,
+                        learning_rate=0.02, objective=OB)
+    acc = [h for h in res.history if h.accepted]
+    assert acc and res.cycle_after.result.label == "converged"
+    assert res.objective_history[-1] < res.objective_history[0]
+    assert res.cycle_after.spectral_radius < cycle.spectral_radius
+    d = res.as_json()
+    for key in ("section", "coordinates", "gains_before", "gains_after",
+                "objective_history", "multipliers_before", "multipliers_after",
+                "z_before", "z_after", "speed_before", "speed_after", "result"):
+        assert key in d
+    assert d["gains_before"]["c"] == pytest.approx(3800.0)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(gains=("m_c",)), "cannot tune 'm_c'"),
+    (dict(gains=("c", "c")), "twice"),
+    (dict(gains=()), "at least one"),
+    (dict(section="touchdown", objective=tn.Objective(robustness=1.0),
+          z0=np.zeros(6)), "robustness"),
+    (dict(section="sideways"), "unknown section"),
+    (dict(z0=[1.0, 2.0]), "z0 must be 9"),
+    (dict(iterations=0), "iterations"),
+    (dict(gains=("l0_des",), setpoints=u.Setpoints(2.5, 0.0)), "l0_des needs a start"),
+    (dict(learning_rate=-1.0), "learning_rate"),
+])
+def test_bad_input(kw, match):
+    kw = {"z0": GUESS, **kw}
+    s = kw.pop("setpoints", S)
+    with pytest.raises(ValueError, match=match):
+        tn.tune_gains(P, s, **kw)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("stability,sped", "unknown objective term 'sped'"),
+    ("speed=fast", "must be a number"),
+    ("stability=0", "at least one weight"),
+    ("stability=-1", "finite and >= 0"),
+])
+def test_objective_parse_errors(text, match):
+    with pytest.raises(ValueError, match=match):
+        tn.Objective.parse(text)
+    assert tn.Objective.parse("stability,speed=10").speed == 10.0

@@ -1,0 +1,605 @@
+"""Gradient-based gain tuning through the limit cycle (implicit function theorem).
+
+`tune_gains` optimises a subset of controller gains (and optionally set-points) with
+optax. Every iteration
+
+1. finds the cycle `z*(u)` by Newton (optimistix), started at the IFT prediction from
+   the previous cycle; its derivative `dz*/du = (I - DP)^{-1} dP/du` is the implicit
+   function theorem at the fixed point (never unrolled hops; see `_Problem.fixed_point`);
+2. evaluates the objective on that cycle and its gradient by forward-mode autodiff
+   (`jax.jacfwd` over the few tuned values; the Jacobian `DP(z*)` inside is itself a
+   `jacfwd` through the event-handled solves, so the gradient is forward-over-forward);
+3. takes an optax step — or rejects it: when Newton does not converge, the map falls,
+   the objective is not finite, or the cycle is not where the IFT predictor put it
+   (`|z*_new - (z*_old + dz*/du du)|_inf > max_jump`: Newton landed on another cycle),
+   the gains go back to the last accepted ones, the step size is halved, and the
+   optimiser state is kept. The run never continues on a
+   lost or wrong cycle; `TuneResult.history` records every attempt.
+
+Reparametrisation (optimisation variable `u`, one per tuned name, `u = 0` at the start):
+
+- positive gains `c, b, K, d_vpp, b_leg, J`-like values and `xd_c_des`:
+  `v = v_ref * exp(u)` (log scale: steps are relative changes; `v_ref` is the starting
+  value, or `ZERO_START` where the start is 0, e.g. `b_leg` starts at 10 N s/m);
+- `phi0` in `(0, pi/2)` rad: `v = (pi/2) * sigmoid(u + logit(2 phi0_start / pi))`;
+- `l0_des` in `(0, l0)`: `v = l0 * sigmoid(u + logit(l0_des_start / l0))`.
+
+Objective terms (weights in `Objective`; a weight of 0 drops the term):
+
+- `stability`: a smooth upper bound of the spectral radius, Gelfand's
+  `rho_k = ||DP^k||_F^(1/k)` with `k = 2^gelfand_squarings` (default 32). It is smooth
+  where the largest modulus switches between eigenvalues or belongs to a complex pair,
+  needs no eigenvectors, and `rho(DP) <= rho_k` always, so `rho_k <= 0.9` guarantees
+  `max |lambda| <= 0.9`; it converges to `rho` as `k` grows (the gap is at most the
+  `1/k`-th power of the eigenvector condition number).
+- `speed`: `((v_mean - xd_c_des) / xd_c_des)^2`, `v_mean` = forward CoM travel over one
+  cycle / period.
+- `robustness` (apex section): the mean log-contraction of the distance to the cycle over
+  `robustness_hops` hops of the nonlinear map, started from the cycle's apex with `y_c`
+  lowered by `perturbation` (spec section 6's test: 7.5 %):
+  `(1/m) log(|P^m(z_p) - z*| / |z_p - z*|)`. Negative when the perturbation shrinks; a
+  fall within the hops makes it infinite (the step is rejected). It is a differentiable
+  stand-in for "the largest perturbation the cycle survives", which is a step function of
+  the gains; that survival itself is checked by simulation (`perturbed_survival`).
+- `margin`: a barrier keeping the cycle away from the `foot_stuck` fall, where the
+  swing torque at lift-off pushes the foot into the ground (tuning for stability walks
+  into it: a stiffer swing `c` pushes harder): `-log(a / (a + g))`, `a` = the foot's
+  upward acceleration just after the cycle's lift-off (infinite for `a <= 0`, about
+  `g / a` when `a >> g`).
+- `fold`: `-log |det(I - DP)| = -sum log |1 - lambda_i|`, a barrier against a multiplier
+  reaching +1, where the cycle family folds in gain space and Newton loses it (seen
+  when tuning the paper's cycle at (5.0, 0.087): a real multiplier at 0.997 stops it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optax
+import optimistix as optx
+
+from .cycles import STRUCTURAL_ZEROS, CycleResult, FixedPoint, LimitCycle, _to_cycle
+from .events import foot_lift_acceleration
+from .params import PARAM_NAMES, SETPOINT_NAMES, Params, Setpoints, Thresholds, validate
+from .results import Result
+from .return_maps import (
+    SECTIONS,
+    apex_to_state,
+    liftoff_to_state,
+    return_map,
+    touchdown_to_state,
+)
+from .solver import SolverOptions
+
+#: the controller gains of the paper (spec section 4) plus the optional leg damper
+GAIN_NAMES = ("c", "b", "K", "phi0", "d_vpp", "b_leg")
+TUNABLE = GAIN_NAMES + SETPOINT_NAMES
+_LOGISTIC = ("phi0", "l0_des")
+#: where a log-scaled value starts at 0 (the log needs > 0), tuning starts it here
+#: (b_leg: about 2 % of the leg's critical damping 2 sqrt(k m_f) = 534 N s/m)
+ZERO_START = {"b_leg": 10.0, "c": 1.0, "b": 1.0, "K": 0.01, "d_vpp": 0.01}
+
+
+WEIGHTS = ("stability", "speed", "robustness", "margin", "fold")
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weights and settings of the tuning objective (see the module docstring)."""
+
+    stability: float = 1.0
+    speed: float = 0.0
+    robustness: float = 0.0
+    margin: float = 0.0
+    fold: float = 0.0
+    perturbation: float = 0.075  # relative lowering of the apex height y_c
+    robustness_hops: int = 3
+    gelfand_squarings: int = 5  # k = 2**5 = 32
+
+    def __post_init__(self):
+        for name in WEIGHTS:
+            w = getattr(self, name)
+            if not (math.isfinite(w) and w >= 0):
+                raise ValueError(f"objective weight {name} must be finite and >= 0, "
+                                 f"got {w!r}")
+        if all(getattr(self, n) == 0 for n in WEIGHTS):
+            raise ValueError(f"the objective needs at least one weight > 0 "
+                             f"({', '.join(WEIGHTS)})")
+        if not 0 < self.perturbation < 1:
+            raise ValueError(f"perturbation must be in (0, 1), got {self.perturbation!r}")
+        if not (isinstance(self.robustness_hops, int) and self.robustness_hops >= 1):
+            raise ValueError(f"robustness_hops must be an int >= 1, got "
+                             f"{self.robustness_hops!r}")
+        if not (isinstance(self.gelfand_squarings, int) and 1 <= self.gelfand_squarings
+                <= 8):
+            raise ValueError(f"gelfand_squarings must be an int in [1, 8], got "
+                             f"{self.gelfand_squarings!r}")
+
+    @classmethod
+    def parse(cls, text: str, **kw) -> Objective:
+        """`"stability,speed"` or `"stability=1,speed=10"` (unnamed terms weigh 1)."""
+        weights = dict.fromkeys(WEIGHTS, 0.0)
+        for item in [t.strip() for t in text.split(",") if t.strip()]:
+            name, _, w = item.partition("=")
+            name = name.strip()
+            if name not in weights:
+                raise ValueError(f"unknown objective term {name!r}; allowed: "
+                                 f"{', '.join(weights)}")
+            try:
+                weights[name] = float(w) if w else 1.0
+            except ValueError:
+                raise ValueError(f"objective weight for {name} must be a number, got "
+                                 f"{w!r}") from None
+        return cls(**weights, **kw)
+
+
+# ----------------------------------------------------------------- reparametrisation
+
+
+def _logit(p):
+    return math.log(p / (1.0 - p))
+
+
+def _ref_values(names, params, setpoints):
+    """Per name: the reference `v_ref` (log names) or the logit offset (logistic)."""
+    ref = []
+    for n in names:
+        v = float(getattr(params if n in PARAM_NAMES else setpoints, n))
+        if n == "phi0":
+            ref.append(_logit(v / (math.pi / 2)))
+        elif n == "l0_des":
+            ref.append(_logit(v / float(params.l0)))
+        else:
+            ref.append(v if v > 0 else ZERO_START.get(n, 1.0))
+    return tuple(ref)
+
+
+def _values(u, names, ref, params):
+    out = {}
+    for i, n in enumerate(names):
+        if n == "phi0":
+            out[n] = (math.pi / 2) * jax.nn.sigmoid(u[i] + ref[i])
+        elif n == "l0_des":
+            out[n] = params.l0 * jax.nn.sigmoid(u[i] + ref[i])
+        else:
+            out[n] = ref[i] * jnp.exp(u[i])
+    return out
+
+
+def _u0(names):
+    return np.zeros(len(names))
+
+
+def _apply(values, params, setpoints):
+    p = {k: v for k, v in values.items() if k in PARAM_NAMES}
+    s = {k: v for k, v in values.items() if k in SETPOINT_NAMES}
+    return dataclasses.replace(params, **p), dataclasses.replace(setpoints, **s)
+
+
+# ----------------------------------------------------------------- objective
+
+
+def gelfand_radius(J, squarings: int = 5):
+    """`||J^k||_F^(1/k)`, `k = 2**squarings`, by normalised repeated squaring (an upper
+    bound of the spectral radius, smooth in `J`)."""
+    A = J
+    n = jnp.linalg.norm(A)
+    A, c = A / n, jnp.log(n)
+    for _ in range(squarings):
+        A = A @ A
+        n = jnp.linalg.norm(A)
+        A, c = A / n, 2 * c + jnp.log(n)
+    return jnp.exp(c / 2**squarings)
+
+
+def _start_state(section, z, params, setpoints):
+    if section == "apex":
+        return apex_to_state(z)[0]
+    if section == "touchdown":
+        return touchdown_to_state(z, params, setpoints)[0]
+    return liftoff_to_state(z, params)[0]
+
+
+def mean_speed(section, z, r, params, setpoints):
+    """Forward CoM travel over one return of the map divided by its period."""
+    x0 = _start_state(section, z, params, setpoints)
+    return (r.x[0] - x0[0]) / r.period
+
+
+def perturb_apex(z, fraction):
+    """The apex point with the trunk height `y_c` lowered by `fraction`."""
+    return z.at[0].multiply(1.0 - fraction)
+
+
+class _Problem(eqx.Module):
+    names: tuple = eqx.field(static=True)
+    ref: jnp.ndarray  # per name: v_ref or the logit offset (an array: no recompiles)
+    section: str = eqx.field(static=True)
+    objective: Objective = eqx.field(static=True)
+    opts: SolverOptions
+    tol: float = eqx.field(static=True)
+    max_newton: int = eqx.field(static=True)
+    params: Params
+    setpoints: Setpoints
+    thresholds: Thresholds
+    weights: jnp.ndarray  # the objective's weights in WEIGHTS order (no recompile)
+
+    def models(self, u):
+        return _apply(_values(u, self.names, self.ref, self.params), self.params,
+                      self.setpoints)
+
+    def map(self, z, u):
+        p, s = self.models(u)
+        return return_map(self.section)(z, p, s, self.thresholds, self.opts)
+
+    def fixed_point(self, u, z0):
+        """The cycle near `z0`; its derivative in `u` is the IFT tangent.
+
+        Newton runs on stop-gradient values; the returned `z` equals its root `z_s`
+        and carries the tangent `(I - DP)^{-1} dP/du` through the identity
+        `z = z_s + (I - DP_s)^{-1} (r(u) - r_s)`, `r(u) = P(z_s, u) - z_s` (first-order
+        exact at the fixed point). optimistix's `ImplicitAdjoint` computes the same
+        tangent but raises inside jit when the cycle is lost (a singular or NaN
+        operator), and a lost cycle must be a rejected step, not a crash."""
+        u_s = jax.lax.stop_gradient(u)
+
+        def F(z, uu):
+            r = self.map(z, uu)
+            return jnp.where(r.result == Result.COMPLETED, r.z - z, jnp.nan)
+
+        sol = optx.root_find(
+            F, optx.Newton(rtol=self.tol, atol=self.tol, linear_solver=lx.LU()), z0,
+            args=u_s, throw=False, max_steps=self.max_newton)
+        z_s = jax.lax.stop_gradient(sol.value)
+        J_s = jax.lax.stop_gradient(jax.jacfwd(lambda zz: self.map(zz, u_s).z)(z_s))
+        r = self.map(z_s, u).z - z_s
+        dz = jnp.linalg.solve(jnp.eye(z_s.shape[0]) - J_s, r - jax.lax.stop_gradient(r))
+        return z_s + dz, sol.stats["num_steps"], J_s
+
+    def terms(self, u, z0):
+        """Objective and its parts at the cycle found from `z0` (differentiable in
+        `u` through the fixed point)."""
+        z, iters, _ = self.fixed_point(u, z0)
+        p, s = self.models(u)
+        r = self.map(z, u)
+        J = jax.jacfwd(lambda zz: self.map(zz, u).z)(z)
+        ob = self.objective
+        w = dict(zip(WEIGHTS, self.weights, strict=True))
+        rho_s = gelfand_radius(J, ob.gelfand_squarings)
+        v = mean_speed(self.section, z, r, p, s)
+        speed_err = (v - s.xd_c_des) / s.xd_c_des
+        total = w["stability"] * rho_s + w["speed"] * speed_err**2
+        contraction = lift = jnp.nan
+        fold = -jnp.linalg.slogdet(jnp.eye(J.shape[0]) - J)[1]
+        total = total + w["fold"] * fold
+        if ob.margin > 0:
+            # the foot's upward acceleration just after the cycle's lift-off
+            lift = foot_lift_acceleration(r.x_liftoff, p, s, r.phi_d_liftoff)
+            total = total + w["margin"] * jnp.where(
+                lift > 0, -jnp.log(lift / (lift + p.g)), jnp.inf)
+        if ob.robustness > 0:
+            zp = perturb_apex(z, ob.perturbation)
+            d0 = jnp.linalg.norm(zp - z)
+            zk, ok = zp, jnp.asarray(True)
+            for _ in range(ob.robustness_hops):
+                rk = self.map(zk, u)
+                ok = ok & (rk.result == Result.COMPLETED)
+                zk = rk.z
+            contraction = jnp.where(
+                ok, jnp.log(jnp.linalg.norm(zk - z) / d0) / ob.robustness_hops, jnp.inf)
+            total = total + w["robustness"] * contraction
+        residual = jnp.max(jnp.abs(jax.lax.stop_gradient(r.z - z)))
+        aux = dict(total=total, z=z, residual=residual, iterations=iters,
+                   map_result=r.result, jacobian=J, period=r.period, speed=v,
+                   speed_error=speed_err, gelfand=rho_s, contraction=contraction,
+                   liftoff_acceleration=lift, fold=fold)
+        return (total, z), jax.tree_util.tree_map(jax.lax.stop_gradient, aux)
+
+    def value_and_grad(self, u, z0):
+        """`(aux, d objective/du, dz*/du)`."""
+        (grad, dz), aux = jax.jacfwd(lambda uu: self.terms(uu, z0), has_aux=True)(u)
+        return aux, grad, dz
+
+
+@eqx.filter_jit
+def _value_and_grad(problem, u, z0):
+    return problem.value_and_grad(u, z0)
+
+
+def evaluate(problem: _Problem, u, z0):
+    """`(aux, gradient, dz*/du)` of the tuning objective at `u` for the cycle near
+    `z0` (compiled once per problem structure); `aux` holds the objective (`total`),
+    its parts and the cycle."""
+    return _value_and_grad(problem, jnp.asarray(u, jnp.float64),
+                           jnp.asarray(z0, jnp.float64))
+
+
+# ----------------------------------------------------------------- driver
+
+
+@dataclasses.dataclass
+class TuneStep:
+    iteration: int
+    accepted: bool
+    reason: str  # "accepted", or why the step was rejected
+    objective: float
+    spectral_radius: float
+    speed: float
+    values: dict
+    learning_rate: float
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """What `tune_gains` returns (`params`/`setpoints` carry the tuned values)."""
+
+    section: str
+    names: tuple
+    values_before: dict
+    values_after: dict
+    cycle_before: LimitCycle
+    cycle_after: LimitCycle
+    speed_before: float
+    speed_after: float
+    params: Params
+    setpoints: Setpoints
+    history: list
+    converged: bool
+    reason: str
+    seconds: float
+
+    objective_before: float = math.nan
+
+    @property
+    def objective_history(self) -> list:
+        """The objective at the start and after every accepted step."""
+        return [self.objective_before] + [h.objective for h in self.history if h.accepted]
+
+    def as_json(self) -> dict:
+        def mult(c):
+            return [[float(m.real), float(m.imag)] for m in c.multipliers]
+
+        return {
+            "section": self.section,
+            "coordinates": list(SECTIONS[self.section]),
+            "gains_before": self.values_before,
+            "gains_after": self.values_after,
+            "objective_history": self.objective_history,
+            "multipliers_before": mult(self.cycle_before),
+            "multipliers_after": mult(self.cycle_after),
+            "spectral_radius_before": self.cycle_before.spectral_radius,
+            "spectral_radius_after": self.cycle_after.spectral_radius,
+            "z_before": [float(v) for v in self.cycle_before.z],
+            "z_after": [float(v) for v in self.cycle_after.z],
+            "speed_before": self.speed_before,
+            "speed_after": self.speed_after,
+            "period_after": self.cycle_after.period,
+            "iterations": len(self.history),
+            "rejected_steps": sum(not h.accepted for h in self.history),
+            "converged": self.converged,
+            "stop_reason": self.reason,
+            "seconds": self.seconds,
+            "result": self.cycle_after.result.label,
+            # every parameter and set-point after tuning (to rebuild the model)
+            "values_after": {n: float(np.asarray(getattr(o, n)))
+                             for o, names in ((self.params, PARAM_NAMES),
+                                              (self.setpoints, SETPOINT_NAMES))
+                             for n in names},
+        }
+
+
+def _cycle_from_aux(aux, section, tol) -> LimitCycle:
+    J = aux["jacobian"]
+    fp = FixedPoint(z=aux["z"], residual=aux["residual"], iterations=aux["iterations"],
+                    jacobian=J, multipliers=jnp.linalg.eigvals(J),
+                    map_result=aux["map_result"],
+                    converged=(aux["residual"] <= 10 * tol)
+                    & (aux["map_result"] == Result.COMPLETED), period=aux["period"])
+    return _to_cycle(fp, section, tol)
+
+
+def _float_values(names, ref, params, u):
+    vals = _values(jnp.asarray(u), names, ref, params)
+    return {n: float(vals[n]) for n in names}
+
+
+def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
+               thresholds: Thresholds | None = None, *, z0, gains=("c", "b", "K",
+               "phi0", "d_vpp"), objective: Objective | None = None,
+               section: str = "apex", iterations: int | None = None,
+               max_iterations: int = 300, learning_rate: float = 0.05,
+               target_radius: float = 0.9, speed_tol: float = 0.02,
+               max_jump: float = 0.1, tol: float = 1e-11, max_newton: int = 30,
+               opts: SolverOptions | None = None, progress=None) -> TuneResult:
+    """Tune `gains` (names of `GAIN_NAMES` or set-points) from the cycle near `z0`.
+
+    Optimiser: `optax.adam(learning_rate)` on the reparametrised variables (module
+    docstring); a rejected step halves the step size (down to `learning_rate / 1024`,
+    then the run stops), an accepted one lets it grow back by 1.25x up to
+    `learning_rate`.
+
+    Each trial step starts Newton at the IFT prediction `z* + (dz*/du) du`.
+
+    Stops after `iterations` steps if given; otherwise at its own convergence test —
+    the cycle converged with `max |lambda| <= target_radius` and, when the speed term is
+    on, `|speed error| <= speed_tol` — or when `max_iterations` is reached, or the step
+    size collapses. `progress(step: TuneStep)` is called after every attempt."""
+    params = Params() if params is None else params
+    setpoints = Setpoints() if setpoints is None else setpoints
+    thresholds = Thresholds() if thresholds is None else thresholds
+    opts = SolverOptions() if opts is None else opts
+    objective = Objective() if objective is None else objective
+    validate(params, setpoints, thresholds)
+    if section not in SECTIONS:
+        raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
+    names = tuple(gains)
+    if not names:
+        raise ValueError(f"gains must name at least one of {', '.join(TUNABLE)}")
+    for n in names:
+        if n not in TUNABLE:
+            raise ValueError(f"cannot tune {n!r}; allowed: {', '.join(TUNABLE)} (the "
+                             f"body parameters stay fixed)")
+    for n, (lo, hi, what) in (("phi0", (0.0, math.pi / 2, "(0, pi/2) rad")),
+                              ("l0_des", (0.0, float(params.l0), "(0, l0) m"))):
+        v = float(getattr(params if n in PARAM_NAMES else setpoints, n))
+        if n in names and not lo < v < hi:
+            raise ValueError(f"tuning {n} needs a start value in {what}, got {v!r}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"gains lists a name twice: {', '.join(names)}")
+    if objective.robustness > 0 and section != "apex":
+        raise ValueError("the robustness term perturbs the apex height; use "
+                         "section='apex' with it")
+    if iterations is not None and not (isinstance(iterations, int) and iterations >= 1):
+        raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
+    if not (learning_rate > 0 and math.isfinite(learning_rate)):
+        raise ValueError(f"learning_rate must be > 0, got {learning_rate!r}")
+    z0 = np.asarray(z0, float)
+    if z0.shape != (len(SECTIONS[section]),) or not np.all(np.isfinite(z0)):
+        raise ValueError(f"z0 must be {len(SECTIONS[section])} finite numbers for the "
+                         f"{section} section, got {z0.tolist()}")
+
+    t_start = time.perf_counter()
+    u = _u0(names)  # a tuned value that is 0 starts at ZERO_START (log scale needs > 0)
+    zero_start = {n: jnp.asarray(ZERO_START.get(n, 1.0), jnp.float64) for n in names
+                  if float(getattr(params if n in PARAM_NAMES else setpoints, n)) == 0
+                  and n not in _LOGISTIC}
+    params, setpoints = _apply(zero_start, params, setpoints)
+    problem = make_problem(params, setpoints, thresholds, gains=names,
+                           objective=objective, section=section, opts=opts, tol=tol,
+                           max_newton=max_newton)
+    ref = problem.ref
+    aux, grad, dz = _value_and_grad(problem, jnp.asarray(u), jnp.asarray(z0))
+    cycle0 = _cycle_from_aux(aux, section, tol)
+    if cycle0.result != CycleResult.CONVERGED or not np.isfinite(float(aux["total"])):
+        raise ValueError(f"no cycle to tune from z0: Newton gave {cycle0.result.label} "
+                         f"(residual {cycle0.residual:.3g}, objective "
+                         f"{float(aux['total']):.4g})")
+    values0 = _float_values(names, ref, params, u)
+    speed0 = float(aux["speed"])
+
+    opt = optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
+    state = opt.init(jnp.asarray(u))
+    lr = learning_rate
+    best = dict(u=u, aux=aux, grad=grad, dz=dz)
+    history: list[TuneStep] = []
+    limit = iterations if iterations is not None else max_iterations
+    converged, reason = False, "max_iterations"
+
+    def done(a):
+        c = _cycle_from_aux(a, section, tol)
+        ok = c.result == CycleResult.CONVERGED and c.spectral_radius <= target_radius
+        if objective.speed > 0:
+            ok = ok and abs(float(a["speed_error"])) <= speed_tol
+        return ok
+
+    if iterations is None and done(aux):
+        converged, reason = True, "converged"
+        limit = 0
+    for it in range(1, limit + 1):
+        state.hyperparams["learning_rate"] = jnp.asarray(lr)
+        updates, new_state = opt.update(best["grad"], state, jnp.asarray(best["u"]))
+        u_new = np.asarray(optax.apply_updates(jnp.asarray(best["u"]), updates))
+        # predictor: the IFT tangent of the accepted cycle; Newton corrects from there
+        z_pred = np.asarray(best["aux"]["z"]) + np.asarray(best["dz"]) @ (u_new - best["u"])
+        a_new, g_new, dz_new = _value_and_grad(problem, jnp.asarray(u_new),
+                                               jnp.asarray(z_pred))
+        c_new = _cycle_from_aux(a_new, section, tol)
+        jump = float(np.max(np.abs(np.asarray(a_new["z"]) - z_pred)))
+        if c_new.result != CycleResult.CONVERGED:
+            why = f"rejected: Newton {c_new.result.label}"
+        elif not np.isfinite(float(a_new["total"])) or not np.all(np.isfinite(g_new)):
+            why = "rejected: objective not finite (a fall in the robustness hops?)"
+        elif jump > max_jump:
+            why = f"rejected: cycle {jump:.3g} away from the prediction"
+        else:
+            why = "accepted"
+        accepted = why == "accepted"
+        step = TuneStep(iteration=it, accepted=accepted, reason=why,
+                        objective=float(a_new["total"]),
+                        spectral_radius=(c_new.spectral_radius
+                                         if c_new.result == CycleResult.CONVERGED
+                                         else math.nan),
+                        speed=float(a_new["speed"]),
+                        values=_float_values(names, ref, params, u_new),
+                        learning_rate=lr)
+        history.append(step)
+        if progress is not None:
+            progress(step)
+        if accepted:
+            best = dict(u=u_new, aux=a_new, grad=g_new, dz=dz_new)
+            state = new_state
+            lr = min(learning_rate, lr * 1.25)
+            if iterations is None and done(a_new):
+                converged, reason = True, "converged"
+                break
+        else:
+            lr *= 0.5
+            if lr < learning_rate / 1024:
+                reason = "step size collapsed (the cycle is lost in every direction)"
+                break
+    if iterations is not None:
+        converged = done(best["aux"])
+        reason = "iterations"
+    cycle1 = _cycle_from_aux(best["aux"], section, tol)
+    values1 = _float_values(names, ref, params, best["u"])
+    p1, s1 = _apply({k: jnp.asarray(v) for k, v in values1.items()}, params, setpoints)
+    return TuneResult(section=section, names=names, values_before=values0,
+                      values_after=values1, cycle_before=cycle0, cycle_after=cycle1,
+                      speed_before=speed0, speed_after=float(best["aux"]["speed"]),
+                      params=p1, setpoints=s1, history=history, converged=converged,
+                      reason=reason, seconds=time.perf_counter() - t_start,
+                      objective_before=float(aux["total"]))
+
+
+def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objective=None,
+                 section="apex", opts=None, tol=1e-11, max_newton=30) -> _Problem:
+    """The tuning problem object (`.terms(u, z0)`, `.value_and_grad(u, z0)`), for
+    checks and notebooks."""
+    params = Params() if params is None else params
+    setpoints = Setpoints() if setpoints is None else setpoints
+    objective = Objective() if objective is None else objective
+    # the compiled program depends only on which optional terms are on (weights are
+    # array leaves: changing them does not recompile)
+    structure = dataclasses.replace(objective, stability=1.0, speed=1.0,
+                                    robustness=float(objective.robustness > 0),
+                                    margin=float(objective.margin > 0))
+    names = tuple(gains)
+    return _Problem(names=names,
+                    ref=jnp.asarray(_ref_values(names, params, setpoints), jnp.float64),
+                    section=section, objective=structure,
+                    opts=SolverOptions() if opts is None else opts, tol=tol,
+                    max_newton=max_newton, params=params, setpoints=setpoints,
+                    thresholds=Thresholds() if thresholds is None else thresholds,
+                    weights=jnp.asarray([getattr(objective, n) for n in WEIGHTS],
+                                        jnp.float64))
+
+
+__all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneResult",
+           "TuneStep", "evaluate", "gelfand_radius", "make_problem", "mean_speed",
+           "perturb_apex", "perturbed_start", "perturbed_survival", "tune_gains"]
+
+
+def perturbed_start(z_apex, fraction: float = 0.075):
+    """`(x0, phi_d0)`: the cycle's apex with the trunk height lowered by `fraction`
+    (spec section 6's perturbation test), everything else unchanged."""
+    x, phi_d = apex_to_state(perturb_apex(jnp.asarray(z_apex, jnp.float64), fraction))
+    return x, phi_d
+
+
+def perturbed_survival(z_apex, params: Params, setpoints: Setpoints,
+                       thresholds: Thresholds | None = None, *,
+                       fraction: float = 0.075, n_steps: int = 100,
+                       opts: SolverOptions | None = None):
+    """Simulate `n_steps` from the perturbed apex; returns the `Simulation`."""
+    from .simulation import simulate
+
+    x0, phi_d0 = perturbed_start(z_apex, fraction)
+    return simulate(x0, params, setpoints, n_steps=n_steps, phi_d0=phi_d0,
+                    thresholds=thresholds, opts=opts)
