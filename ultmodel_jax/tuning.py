@@ -20,7 +20,7 @@ Reparametrisation (optimisation variable `u`, one per tuned name, `u = 0` at the
 
 - positive gains `c, b, K, d_vpp, b_leg, J`-like values and `xd_c_des`:
   `v = v_ref * exp(u)` (log scale: steps are relative changes; `v_ref` is the starting
-  value, or `ZERO_START` where the start is 0, e.g. `b_leg` starts at 10 N s/m);
+  value, or `ZERO_START` where the start is 0, e.g. `b_leg` starts at 1 N s/m);
 - `phi0` in `(0, pi/2)` rad: `v = (pi/2) * sigmoid(u + logit(2 phi0_start / pi))`;
 - `l0_des` in `(0, l0)`: `v = l0 * sigmoid(u + logit(l0_des_start / l0))`.
 
@@ -83,8 +83,9 @@ GAIN_NAMES = ("c", "b", "K", "phi0", "d_vpp", "b_leg")
 TUNABLE = GAIN_NAMES + SETPOINT_NAMES
 _LOGISTIC = ("phi0", "l0_des")
 #: where a log-scaled value starts at 0 (the log needs > 0), tuning starts it here
-#: (b_leg: about 2 % of the leg's critical damping 2 sqrt(k m_f) = 534 N s/m)
-ZERO_START = {"b_leg": 10.0, "c": 1.0, "b": 1.0, "K": 0.01, "d_vpp": 0.01}
+#: (b_leg: 0.2 % of the leg's critical damping 2 sqrt(k m_f) = 534 N s/m, so the
+#: cycle barely moves; the log scale lets it grow by the step size per step)
+ZERO_START = {"b_leg": 1.0, "c": 1.0, "b": 1.0, "K": 0.01, "d_vpp": 0.01}
 
 
 WEIGHTS = ("stability", "speed", "robustness", "margin", "fold")
