@@ -34,3 +34,9 @@ def test_figures_quick(tmp_path, capsys):
     text = (out / "report.txt").read_text()
     assert "paper: both stable" in text
     assert np.isfinite(rep["seconds"])
+
+
+def test_figures_bad_selection(tmp_path, capsys):
+    assert main(["figures", "--out", str(tmp_path), "--only", "poincare,bogus"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown figure(s) ['bogus']" in err and "sweep_stable" in err

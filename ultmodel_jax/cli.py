@@ -369,8 +369,13 @@ def cmd_figures(args):
         except (OSError, KeyError, json.JSONDecodeError) as e:
             raise CLIError(f"--tuned {args.tuned}: not a `ultmodel tune --json` output "
                            f"({e})") from None
-    rep = make_figures(args.out, settings, tuned=tuned,
-                       log=(lambda m: None) if args.json else print)
+    only = None if args.only is None else [n.strip() for n in args.only.split(",")
+                                           if n.strip()]
+    try:
+        rep = make_figures(args.out, settings, tuned=tuned, only=only,
+                           log=(lambda m: None) if args.json else print)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
     if args.json:
         print(json.dumps(rep))
     else:
@@ -490,6 +495,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="small grids and few steps (a smoke test, not the figures)")
     fg.add_argument("--starts", type=int, default=None,
                     help="multi-start Newton guesses per paper set-point (default 64)")
+    fg.add_argument("--only", default=None,
+                    help="comma-separated subset of fixed_points, gait, sweep, "
+                         "sweep_stable, perturbation, poincare (default: all)")
     fg.add_argument("--tuned", default=None,
                     help="a `ultmodel tune --json` output to add as a tuned cycle")
     fg.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -257,12 +257,20 @@ def fig_poincare(out, z, p, s, n_steps, dv=0.15):
     return runs
 
 
+FIGURES = ("fixed_points", "gait", "sweep", "sweep_stable", "perturbation", "poincare")
+
+
 def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | None = None,
-                 log=print) -> dict:
-    """Write every figure and `report.txt` into `outdir`; returns the report dict.
+                 log=print, only=None) -> dict:
+    """Write every figure (or those named in `only`, from `FIGURES`) and `report.txt`
+    (the claims of those figures) into `outdir`; returns the report dict.
     `tuned`: optional `{"params": Params, "setpoints": Setpoints, "z": apex cycle,
     "label": str}` added to the perturbation and fixed-point figures."""
     settings = settings or Settings()
+    only = FIGURES if only is None else tuple(only)
+    bad = [n for n in only if n not in FIGURES]
+    if bad or not only:
+        raise ValueError(f"unknown figure(s) {bad}; allowed: {', '.join(FIGURES)}")
     os.makedirs(outdir, exist_ok=True)
     t0 = time.perf_counter()
     rep: dict = {"claims": []}
@@ -278,6 +286,8 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
     # fixed points at the paper's set-points, Table I gains
     paper_cycles = {}
     for name, (state, (xd, l0d)) in PAPER_STATES.items():
+        if "fixed_points" not in only and "perturbation" not in only:
+            break
         s = Setpoints(xd, l0d)
         found = find_cycles(Params(), s, n_starts=settings.n_starts,
                             guesses=PAPER_GUESSES[name])
@@ -297,6 +307,33 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
               f"gains, apex section [y_c, x_f - x_c, y_f, theta, xd_c, xd_f, yd_f, "
               f"thetad]", f"{_fmt(z_paper)}, stable", model)
         log(f"{name}: {model}")
+    if "fixed_points" in only:
+        _fixed_points_figure(outdir, paper_cycles, stable, tuned, claim)
+
+    if "gait" in only:  # gait figure of the stable cycle
+        fig_gait(os.path.join(outdir, "gait.png"), p_st, s_st, stable)
+        log("gait.png")
+    if "sweep" in only:
+        _sweep_figure(outdir, settings, claim, log)
+    if "sweep_stable" in only:
+        _stable_sweep_figure(outdir, settings, p_st, s_st, stable, claim, log)
+    if "perturbation" in only:
+        _perturbation_figure(outdir, settings, paper_cycles, p_st, s_st, stable, tuned,
+                             claim, log)
+    if "poincare" in only:
+        _poincare_figure(outdir, settings, p_st, s_st, stable, claim, log)
+
+    rep["seconds"] = time.perf_counter() - t0
+    text = ("ULT-model: the paper's claims vs this model (computed by `ultmodel figures`"
+            f", {rep['seconds']:.0f} s)\n\n" + "\n".join(lines) + "\n")
+    with open(os.path.join(outdir, "report.txt"), "w") as f:
+        f.write(text)
+    with open(os.path.join(outdir, "report.json"), "w") as f:
+        json.dump(rep, f, indent=1)
+    return rep
+
+
+def _fixed_points_figure(outdir, paper_cycles, stable, tuned, claim):
     cyc_fig = {f"'{n}' set-point": (c, f"Table I gains at ({float(s.xd_c_des):g}, "
                                        f"{float(s.l0_des):g})")
                for n, (c, s, _) in paper_cycles.items()}
@@ -310,11 +347,8 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
                                   f"max |lambda| {c.spectral_radius:.3f}")
                     for n, (c, _, _) in paper_cycles.items()))
 
-    # gait figure of the stable cycle
-    fig_gait(os.path.join(outdir, "gait.png"), p_st, s_st, stable)
-    log("gait.png")
 
-    # sweeps
+def _sweep_figure(outdir, settings, claim, log):
     ds, st = fig_sweep(os.path.join(outdir, "sweep.png"), settings)
     n_surv = int((ds.steps_to_fall.values >= settings.n_steps).sum())
     claim(f"steps-to-fall map over xd_c_des {settings.sweep_xd} x l0_des "
@@ -323,6 +357,9 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
           f"{n_surv} of {ds.steps_to_fall.size} cells survive; most steps survived "
           f"{int(ds.steps_to_fall.values.max())}")
     log(f"sweep.png ({st.run_s:.1f} s)")
+
+
+def _stable_sweep_figure(outdir, settings, p_st, s_st, stable, claim, log):
     grid = continue_grid(stable, _axis("xd_c_des", settings.stable_xd),
                          _axis("l0_des", settings.stable_l0), p_st, s_st)
     x_apex, phi_d = _apex_start(stable.z)
@@ -337,7 +374,9 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
           f"{n_stable} with a stable cycle")
     log("sweep_stable.png")
 
-    # perturbation test
+
+def _perturbation_figure(outdir, settings, paper_cycles, p_st, s_st, stable, tuned, claim,
+                         log):
     runs = []
     for name, (c, s, _) in paper_cycles.items():
         if c is not None:
@@ -355,6 +394,8 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
                     f"{r['-7.5 %'][0]} steps ({r['-7.5 %'][1]})" for lab, r in summary))
     log("perturbation.png")
 
+
+def _poincare_figure(outdir, settings, p_st, s_st, stable, claim, log):
     pc = fig_poincare(os.path.join(outdir, "poincare.png"), stable.z, p_st, s_st,
                       settings.cobweb_steps)
     claim("CoM-speed Poincaré map: with the angle-of-attack law the apex speed "
@@ -363,15 +404,6 @@ def make_figures(outdir: str, settings: Settings | None = None, tuned: dict | No
           "; ".join(f"{k}: {n} steps ({why}), apex speeds {v[0]:.3f} -> {v[-1]:.3f} "
                     f"m/s (cycle {stable.z[4]:.3f})" for k, (v, n, why) in pc.items()))
     log("poincare.png")
-
-    rep["seconds"] = time.perf_counter() - t0
-    text = ("ULT-model: the paper's claims vs this model (computed by `ultmodel figures`"
-            f", {rep['seconds']:.0f} s)\n\n" + "\n".join(lines) + "\n")
-    with open(os.path.join(outdir, "report.txt"), "w") as f:
-        f.write(text)
-    with open(os.path.join(outdir, "report.json"), "w") as f:
-        json.dump(rep, f, indent=1)
-    return rep
 
 
 def _axis(name, spec):
