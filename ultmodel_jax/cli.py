@@ -234,6 +234,13 @@ def cmd_plot_sweep(args):
     return 0
 
 
+def _z0(args):
+    try:
+        return np.asarray(json.loads(args.z0), dtype=float)
+    except (json.JSONDecodeError, TypeError, ValueError):
+        raise CLIError(f"--z0 must be a JSON list of numbers, got {args.z0!r}") from None
+
+
 def cmd_fixed_point(args):
     from .cycles import find_limit_cycle
     from .return_maps import SECTIONS
@@ -241,11 +248,7 @@ def cmd_fixed_point(args):
     p, s, t = _model(args)
     kw = {}
     if args.z0 is not None:
-        try:
-            kw["z0"] = np.asarray(json.loads(args.z0), dtype=float)
-        except (json.JSONDecodeError, TypeError, ValueError):
-            raise CLIError(
-                f"--z0 must be a JSON list of numbers, got {args.z0!r}") from None
+        kw["z0"] = _z0(args)
     elif args.start is not None or args.state is not None or args.section != "apex":
         x0, _ = _state(args, p, s)
         kw.update(x0=x0, phi_d0=args.phi_d, warmup_steps=args.warmup)
@@ -290,11 +293,7 @@ def cmd_tune(args):
     try:
         objective = Objective.parse(args.objective, perturbation=args.perturbation)
         if args.z0 is not None:
-            try:
-                z0 = np.asarray(json.loads(args.z0), dtype=float)
-            except (json.JSONDecodeError, TypeError, ValueError):
-                raise CLIError(
-                    f"--z0 must be a JSON list of numbers, got {args.z0!r}") from None
+            z0 = _z0(args)
         else:
             if args.section != "apex":
                 raise CLIError("without --z0 the cycle search runs on the apex section; "

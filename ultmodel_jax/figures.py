@@ -76,12 +76,10 @@ def _apex_start(z):
 
 
 def _sim_from_apex(z, p, s, n_steps, fraction=0.0):
-    from .simulation import simulate
+    """`n_steps` from the apex point `z`, its height lowered by `fraction`."""
+    from .tuning import perturbed_survival
 
-    z = np.array(z, float)
-    z[0] *= 1.0 - fraction
-    x0, phi_d = _apex_start(z)
-    return simulate(x0, p, s, n_steps=n_steps, phi_d0=phi_d)
+    return perturbed_survival(z, p, s, fraction=fraction, n_steps=n_steps)
 
 
 def _stable(params=None):
