@@ -75,11 +75,17 @@ def _newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps):
     z = sol.value
     r = P(z, params, setpoints, thresholds, opts)
     J = jax.jacfwd(lambda zz: P(zz, params, setpoints, thresholds, opts).z)(z)
-    res = jnp.max(jnp.abs(r.z - z))
-    return FixedPoint(z=z, residual=res, iterations=sol.stats["num_steps"], jacobian=J,
-                      multipliers=jnp.linalg.eigvals(J), map_result=r.result,
-                      converged=(res <= 10 * tol) & (r.result == Result.COMPLETED),
-                      period=r.period)
+    return fixed_point_record(z, jnp.max(jnp.abs(r.z - z)), sol.stats["num_steps"], J,
+                              r.result, r.period, tol)
+
+
+def fixed_point_record(z, residual, iterations, J, map_result, period, tol):
+    """A `FixedPoint` with its multipliers and the convergence verdict
+    (`|P(z) - z| <= 10 tol` and the map completed)."""
+    return FixedPoint(z=z, residual=residual, iterations=iterations, jacobian=J,
+                      multipliers=jnp.linalg.eigvals(J), map_result=map_result,
+                      converged=(residual <= 10 * tol) & (map_result == Result.COMPLETED),
+                      period=period)
 
 
 @eqx.filter_jit

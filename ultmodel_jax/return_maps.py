@@ -165,6 +165,17 @@ def return_map(section: str):
     return MAPS[section]
 
 
+def from_section(section: str, z, params: Params, setpoints: Setpoints):
+    """`(x, phi_d)` of section coordinates `z` (`x_c` as the section's map starts it)."""
+    if section == "apex":
+        return apex_to_state(z)
+    if section == "touchdown":
+        return touchdown_to_state(z, params, setpoints)
+    if section == "liftoff":
+        return liftoff_to_state(z, params)
+    raise ValueError(f"unknown section {section!r}; allowed: {', '.join(MAPS)}")
+
+
 def to_section(section: str, x, phi_d):
     """Section coordinates of a full state (the inverse of the `*_to_state` maps)."""
     if section == "apex":

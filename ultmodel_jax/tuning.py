@@ -65,17 +65,11 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from .cycles import STRUCTURAL_ZEROS, CycleResult, FixedPoint, LimitCycle, _to_cycle
+from .cycles import STRUCTURAL_ZEROS, CycleResult, LimitCycle, _to_cycle, fixed_point_record
 from .events import foot_lift_acceleration
 from .params import PARAM_NAMES, SETPOINT_NAMES, Params, Setpoints, Thresholds, validate
 from .results import Result
-from .return_maps import (
-    SECTIONS,
-    apex_to_state,
-    liftoff_to_state,
-    return_map,
-    touchdown_to_state,
-)
+from .return_maps import SECTIONS, apex_to_state, from_section, return_map
 from .solver import SolverOptions
 
 #: the controller gains of the paper (spec section 4) plus the optional leg damper
@@ -174,10 +168,6 @@ def _values(u, names, ref, params):
     return out
 
 
-def _u0(names):
-    return np.zeros(len(names))
-
-
 def _apply(values, params, setpoints):
     p = {k: v for k, v in values.items() if k in PARAM_NAMES}
     s = {k: v for k, v in values.items() if k in SETPOINT_NAMES}
@@ -200,17 +190,9 @@ def gelfand_radius(J, squarings: int = 5):
     return jnp.exp(c / 2**squarings)
 
 
-def _start_state(section, z, params, setpoints):
-    if section == "apex":
-        return apex_to_state(z)[0]
-    if section == "touchdown":
-        return touchdown_to_state(z, params, setpoints)[0]
-    return liftoff_to_state(z, params)[0]
-
-
 def mean_speed(section, z, r, params, setpoints):
     """Forward CoM travel over one return of the map divided by its period."""
-    x0 = _start_state(section, z, params, setpoints)
+    x0 = from_section(section, z, params, setpoints)[0]
     return (r.x[0] - x0[0]) / r.period
 
 
@@ -397,12 +379,8 @@ class TuneResult:
 
 
 def _cycle_from_aux(aux, section, tol) -> LimitCycle:
-    J = aux["jacobian"]
-    fp = FixedPoint(z=aux["z"], residual=aux["residual"], iterations=aux["iterations"],
-                    jacobian=J, multipliers=jnp.linalg.eigvals(J),
-                    map_result=aux["map_result"],
-                    converged=(aux["residual"] <= 10 * tol)
-                    & (aux["map_result"] == Result.COMPLETED), period=aux["period"])
+    fp = fixed_point_record(aux["z"], aux["residual"], aux["iterations"],
+                            aux["jacobian"], aux["map_result"], aux["period"], tol)
     return _to_cycle(fp, section, tol)
 
 
@@ -467,7 +445,7 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
                          f"{section} section, got {z0.tolist()}")
 
     t_start = time.perf_counter()
-    u = _u0(names)  # a tuned value that is 0 starts at ZERO_START (log scale needs > 0)
+    u = np.zeros(len(names))  # u = 0 is the start; a value of 0 starts at ZERO_START
     zero_start = {n: jnp.asarray(ZERO_START.get(n, 1.0), jnp.float64) for n in names
                   if float(getattr(params if n in PARAM_NAMES else setpoints, n)) == 0
                   and n not in _LOGISTIC}
@@ -493,14 +471,13 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     limit = iterations if iterations is not None else max_iterations
     converged, reason = False, "max_iterations"
 
-    def done(a):
-        c = _cycle_from_aux(a, section, tol)
+    def done(a, c):
         ok = c.result == CycleResult.CONVERGED and c.spectral_radius <= target_radius
         if objective.speed > 0:
             ok = ok and abs(float(a["speed_error"])) <= speed_tol
         return ok
 
-    if iterations is None and done(aux):
+    if iterations is None and done(aux, cycle0):
         converged, reason = True, "converged"
         limit = 0
     for it in range(1, limit + 1):
@@ -537,7 +514,7 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
             best = dict(u=u_new, aux=a_new, grad=g_new, dz=dz_new)
             state = new_state
             lr = min(learning_rate, lr * 1.25)
-            if iterations is None and done(a_new):
+            if iterations is None and done(a_new, c_new):
                 converged, reason = True, "converged"
                 break
         else:
@@ -545,10 +522,10 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
             if lr < learning_rate / 1024:
                 reason = "step size collapsed (the cycle is lost in every direction)"
                 break
-    if iterations is not None:
-        converged = done(best["aux"])
-        reason = "iterations"
     cycle1 = _cycle_from_aux(best["aux"], section, tol)
+    if iterations is not None:
+        converged = done(best["aux"], cycle1)
+        reason = "iterations"
     values1 = _float_values(names, ref, params, best["u"])
     p1, s1 = _apply({k: jnp.asarray(v) for k, v in values1.items()}, params, setpoints)
     return TuneResult(section=section, names=names, values_before=values0,
@@ -568,7 +545,7 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
     objective = Objective() if objective is None else objective
     # the compiled program depends only on which optional terms are on (weights are
     # array leaves: changing them does not recompile)
-    structure = dataclasses.replace(objective, stability=1.0, speed=1.0,
+    structure = dataclasses.replace(objective, stability=1.0, speed=1.0, fold=1.0,
                                     robustness=float(objective.robustness > 0),
                                     margin=float(objective.margin > 0))
     names = tuple(gains)
@@ -580,11 +557,6 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
                     thresholds=Thresholds() if thresholds is None else thresholds,
                     weights=jnp.asarray([getattr(objective, n) for n in WEIGHTS],
                                         jnp.float64))
-
-
-__all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneResult",
-           "TuneStep", "evaluate", "gelfand_radius", "make_problem", "mean_speed",
-           "perturb_apex", "perturbed_start", "perturbed_survival", "tune_gains"]
 
 
 def perturbed_start(z_apex, fraction: float = 0.075):
@@ -604,3 +576,8 @@ def perturbed_survival(z_apex, params: Params, setpoints: Setpoints,
     x0, phi_d0 = perturbed_start(z_apex, fraction)
     return simulate(x0, params, setpoints, n_steps=n_steps, phi_d0=phi_d0,
                     thresholds=thresholds, opts=opts)
+
+
+__all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneResult",
+           "TuneStep", "evaluate", "gelfand_radius", "make_problem", "mean_speed",
+           "perturb_apex", "perturbed_start", "perturbed_survival", "tune_gains"]
