@@ -6,12 +6,35 @@ thetad]`; `theta` is the trunk inclination from the vertical, positive = forward
 
 from __future__ import annotations
 
+import contextlib
+
 import jax.numpy as jnp
 
+from . import fastmath as fm
 from .params import Params
 
 STATE_NAMES = ("x_c", "y_c", "x_f", "y_f", "theta", "xd_c", "yd_c", "xd_f", "yd_f",
                "thetad")
+
+
+_TRIG = {"sin": jnp.sin, "cos": jnp.cos, "atan2": jnp.arctan2}
+
+
+@contextlib.contextmanager
+def vectorised_trig():
+    """Within this context, code traced uses `fastmath`'s sin, cos and atan2.
+
+    The sweep engine traces its loop inside it: XLA:CPU evaluates float64 `jnp.sin`,
+    `jnp.cos` and `jnp.arctan2` by scalar library calls, which dominate a wide
+    vectorised vector field, while the polynomial versions vectorise (about 1 ulp
+    apart). Elsewhere (single runs, Jacobians, tuning) the library functions are used:
+    the polynomials compile about 1.4x slower there and run no faster."""
+    old = dict(_TRIG)
+    _TRIG.update(sin=fm.sin, cos=fm.cos, atan2=fm.atan2)
+    try:
+        yield
+    finally:
+        _TRIG.update(old)
 
 
 def cross(a, b):
@@ -31,7 +54,7 @@ def norm(a):
 
 def trunk_axis(theta):
     """Unit trunk axis (hip to CoM) $e = (\\sin\\theta, \\cos\\theta)$."""
-    return jnp.stack([jnp.sin(theta), jnp.cos(theta)])
+    return jnp.stack([_TRIG["sin"](theta), _TRIG["cos"](theta)])
 
 
 def hip(x, params: Params):
@@ -42,7 +65,7 @@ def hip(x, params: Params):
 def hip_velocity(x, params: Params):
     """$\\dot r_h = \\dot r_c - d\\,\\dot\\theta\\,(\\cos\\theta, -\\sin\\theta)$."""
     th, thd = x[4], x[9]
-    return x[5:7] - params.d * thd * jnp.stack([jnp.cos(th), -jnp.sin(th)])
+    return x[5:7] - params.d * thd * jnp.stack([_TRIG["cos"](th), -_TRIG["sin"](th)])
 
 
 def leg_vector(x, params: Params):
@@ -62,7 +85,7 @@ def leg_length(x, params: Params):
 def leg_angle(x, params: Params):
     """Angle of attack $\\varphi = \\operatorname{atan2}(r_{l,y}, -r_{l,x})$."""
     r = leg_vector(x, params)
-    return jnp.arctan2(r[1], -r[0])
+    return _TRIG["atan2"](r[1], -r[0])
 
 
 def leg_angle_rate(x, params: Params):

@@ -5,14 +5,16 @@ lane refill.
 waits for the slowest lane of every segment, and for the slowest run of the batch. The
 engine instead runs a single `lax.while_loop` whose body is *one solver step for every
 lane*: an unrolled Tsit5 step on diffrax's tableau (`rk.step`), diffrax's
-`PIDController.adapt_step_size`, and event detection by sign change. The few lanes
-whose step crossed an event (about 1 % per iteration) are gathered into a small buffer,
-where `optimistix.Newton` locates the event on diffrax's Tsit5 dense interpolant, the
-transition is applied, and a lane whose run finished (fall or N steps) writes its
-result and takes the next cell of the queue. So no lane idles while work is left
-(lane-use efficiency is reported), and the costly event work is not paid by every lane.
-A lane that crossed an event while the buffer was full simply retries the same step
-in the next iteration (same inputs, same result).
+`PIDController.adapt_step_size`, and event detection by sign change, computed for all
+lanes at once in struct-of-arrays layout (`_soa_step`). A lane whose step crossed an
+event (about 1 % per iteration) waits, state frozen, until enough lanes wait (three
+quarters of the event buffer, or every running lane); then they are gathered into the
+small buffer, where `optimistix.Newton` locates each event on diffrax's Tsit5 dense
+interpolant, the transition is applied, and a lane whose run finished (fall or N
+steps) writes its result and takes the next cell of the queue. So no lane idles while
+work is left (lane-use efficiency is reported; waiting lane-steps count as idle), and
+the costly event work is paid neither by every lane nor in every iteration. A waiting
+lane re-evaluates the same step (same inputs, same result).
 
 Transitions use `hybrid.apply_transition`, the same code as `simulate`. Every lane's
 arithmetic depends only on its own cell: steps to fall and result codes do not depend
@@ -35,6 +37,7 @@ import numpy as np
 import optimistix as optx
 
 from . import controller as ctl
+from . import dynamics as dyn
 from . import events as ev
 from . import rk
 from .hybrid import (
@@ -141,39 +144,56 @@ def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
     )
 
 
-def _lane_step(L: Lane, opts: SolverOptions):
-    """One solver step of one lane; event detection, no transition yet."""
-    hs = L.hs
-    running = (L.cell >= 0) & ~hs.done
-    args = _args(hs, L.params, L.setpoints, L.thresholds)
+def _soa_step(lanes: Lane, opts: SolverOptions):
+    """One solver step of every lane, with event detection (no transition yet),
+    computed in struct-of-arrays layout.
+
+    Under `vmap` the lane state is `(lanes, 10)`: each state component is a strided
+    column. Here the Tsit5 step, the vector field and the event functions run on
+    `(10, lanes)` arrays (each component a contiguous row; the model's functions are
+    elementwise, so they accept it as is): the Tsit5 step of 512 lanes measured
+    0.31-0.37 us per lane this way against 0.54-0.78 us vmapped (this CPU, noisy).
+    Per lane the arithmetic is that of a per-lane step; diffrax's step-size controller
+    is vmapped over the lane axis (it reduces over the state). The stage increments
+    `k` stay `(7, 10, lanes)`: only the event path reads them, for its few lanes."""
+    hs = lanes.hs
+    running = (lanes.cell >= 0) & ~hs.done
+    args = _args(hs, lanes.params, lanes.setpoints, lanes.thresholds)
     t0 = hs.t
-    t_lim = hs.t_phase_start + L.thresholds.t_phase_max
-    t1 = jnp.minimum(t0 + L.dt, t_lim)
+    t_lim = hs.t_phase_start + lanes.thresholds.t_phase_max
+    t1 = jnp.minimum(t0 + lanes.dt, t_lim)
     t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
-    y1, y_err, f1, k = rk.step(ctl.vector_field, t0, hs.x, t1 - t0, L.f0, args)
-    keep, next_t0, next_t1, _, pid_state, _ = _pid(opts).adapt_step_size(
-        t0, t1, hs.x, y1, args, y_err, rk.ERROR_ORDER, L.pid_state)
-    finite = jnp.all(jnp.isfinite(y1))
+    x = hs.x.T
+    y1, y_err, f1, k = jax.lax.optimization_barrier(
+        rk.step(ctl.vector_field, t0, x, t1 - t0, lanes.f0.T, args))
+    pid = _pid(opts)
+    keep, next_t0, next_t1, _, pid_state, _ = jax.vmap(
+        lambda a, b, y0, y, e, ps: pid.adapt_step_size(a, b, y0, y, None, e,
+                                                       rk.ERROR_ORDER, ps),
+        in_axes=(0, 0, 1, 1, 1, 0))(t0, t1, x, y1, y_err, lanes.pid_state)
+    finite = jnp.all(jnp.isfinite(y1), axis=0)
     keep = keep & finite
-    ev_new = _event_values(t1, y1, args)
-    up = (ev_new > 0) & (L.ev_prev <= 0)
-    down = (ev_new <= 0) & (L.ev_prev > 0)
-    trig = jnp.where(_DIRS, up, down) & keep
-    any_trig = jnp.any(trig)
-    frac = jnp.where(trig, L.ev_prev / (L.ev_prev - ev_new), jnp.inf)
-    idx = jnp.argmin(frac).astype(jnp.int32)
-    t_guess = t0 + jnp.clip(jnp.min(frac), 0.0, 1.0) * (t1 - t0)
+    ev_new = _event_values(t1, y1, args)  # (6, lanes)
+    ev_prev = lanes.ev_prev.T
+    up = (ev_new > 0) & (ev_prev <= 0)
+    down = (ev_new <= 0) & (ev_prev > 0)
+    trig = jnp.where(_DIRS[:, None], up, down) & keep[None, :]
+    any_trig = jnp.any(trig, axis=0)
+    frac = jnp.where(trig, ev_prev / (ev_prev - ev_new), jnp.inf)
+    idx = jnp.argmin(frac, axis=0).astype(jnp.int32)
+    t_guess = t0 + jnp.clip(jnp.min(frac, axis=0), 0.0, 1.0) * (t1 - t0)
     at_limit = keep & ~any_trig & (t1 >= t_lim)
-    seg_steps = L.seg_steps + 1
+    seg_steps = lanes.seg_steps + 1
     dt_next = next_t1 - next_t0
-    failure = jnp.where(~finite & (L.dt < 1e-14), Result.SOLVER_FAILED, 0)
+    failure = jnp.where(~finite & (lanes.dt < 1e-14), Result.SOLVER_FAILED, 0)
     failure = jnp.where(seg_steps > opts.max_solver_steps, Result.SOLVER_MAX_STEPS,
                         failure)
     need = running & (any_trig | at_limit | (failure != 0))
-    return dict(y1=y1, f1=f1, k=k, keep=keep, dt_next=dt_next, pid_state=pid_state,
-                ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
-                seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
-                running=running, need=need, t0=t0, t1=t1)
+    st = dict(y1=y1.T, f1=f1.T, keep=keep, dt_next=dt_next, pid_state=pid_state,
+              ev_new=ev_new.T, trig=any_trig, idx=idx, t_guess=t_guess,
+              seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
+              running=running, need=need, t0=t0, t1=t1)
+    return st, k
 
 
 def _plain_update(L: Lane, st) -> Lane:
@@ -254,26 +274,29 @@ class PoolStats(eqx.Module):
     iterations: jnp.ndarray
     busy_lane_iterations: jnp.ndarray  # lane-iterations that advanced a running cell
     accepted_steps: jnp.ndarray
-    deferred: jnp.ndarray  # event steps retried because the event buffer was full
-
-
-def _take(tree, idx):
-    return jax.tree_util.tree_map(lambda a: a[idx], tree)
-
-
-def _put(tree, idx, sub):
-    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, sub)
+    deferred: jnp.ndarray  # lane-iterations spent waiting for the event path
 
 
 def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
-             event_slots: int | None = None):
+             event_slots: int | None = None, event_batch: int | None = None):
     """Run every cell of `cells` (leading axis) with `n_lanes` lanes and lane refill.
 
-    `event_slots` lanes per iteration get event handling (default `n_lanes // 32`, at
-    least 8: about 1 % of lanes cross an event in a step; an overflow lane retries).
-    Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX."""
+    A lane whose step crossed an event (about 1 % of lanes per iteration) waits, with
+    its state frozen, until `event_batch` lanes wait (default three quarters of the
+    `event_slots`, which default to `n_lanes // 32`, at least 8) or every running lane
+    waits; then up to `event_slots` of them get event handling at once. Waiting never
+    changes a lane's arithmetic, only when its event is handled; a waiting lane
+    re-evaluates its (identical) step, and those lane-steps count as idle.
+    Returns `(CellResult with a leading cell axis,
+    PoolStats)`. Pure JAX; traced with `dynamics.vectorised_trig`."""
+    with dyn.vectorised_trig():
+        return _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch)
+
+
+def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     n = cells.x0.shape[0]
     E = min(n_lanes, max(8, n_lanes // 32) if event_slots is None else event_slots)
+    B = max(1, (3 * E) // 4) if event_batch is None else min(E, event_batch)
     lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
         jnp.arange(n_lanes, dtype=jnp.int32))
     out0 = CellResult(
@@ -286,20 +309,10 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
     head0 = jnp.asarray(min(n_lanes, n), jnp.int32)
     zero = jnp.asarray(0, jnp.int64)
     stats0 = PoolStats(zero, zero, zero, zero)
-
     def cond(c):
         return jnp.any(c[0].cell >= 0)
 
-    def body(c):
-        lanes, out, head, stats = c
-        st = jax.vmap(lambda L: _lane_step(L, opts))(lanes)
-        # lanes loaded done (invalid start, padding) also need the finish path
-        need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
-        lanes = jax.vmap(_plain_update)(lanes, st)
-        (sel,) = jnp.nonzero(need, size=E, fill_value=n_lanes)
-        valid = sel < n_lanes
-        sub = _take(lanes, jnp.minimum(sel, n_lanes - 1))
-        sub_st = _take(st, jnp.minimum(sel, n_lanes - 1))
+    def events(sub, sub_st, head):
         sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
             sub, sub_st)
         # a lane that was already done only needs to be reported and refilled
@@ -307,25 +320,61 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
         sub_new = jax.tree_util.tree_map(
             lambda a, b: jnp.where(was_done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
             sub_new, sub)
-        fin = (fin | was_done) & valid & (sub.cell >= 0)
+        fin = (fin | was_done) & sub_st["valid"] & (sub.cell >= 0)
         res = jax.vmap(_result_of)(sub_new)
-        dest = jnp.where(fin, sub.cell, n)
-        out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
-                                     res)
         rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
         new_idx = jnp.where(fin, head + rank, -1)
-        head = head + jnp.sum(fin).astype(jnp.int32)
         fresh = jax.vmap(lambda i: _init_lane(cells, i, opts))(new_idx)
         sub_new = jax.tree_util.tree_map(
             lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
             fresh, sub_new)
-        lanes = _put(lanes, jnp.where(valid, sel, n_lanes), sub_new)
+        return sub_new, fin, res
+
+    def no_events(sub, sub_st, head):
+        fin = jnp.zeros_like(sub_st["valid"])
+        return sub, fin, jax.vmap(_result_of)(sub)
+
+    def body(c):
+        lanes, out, head, stats = c
+        st, k_soa = _soa_step(lanes, opts)
+        # lanes loaded done (invalid start, padding) also need the finish path
+        need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
+        lanes = jax.vmap(_plain_update)(lanes, st)
+        n_need = jnp.sum(need)
+        n_active = jnp.sum(lanes.cell >= 0)
+        go = (n_need >= B) | ((n_need > 0) & (n_need >= n_active))
+        # the few lanes of the event path are gathered outside the `cond`, so that
+        # only they (not the whole pool) pass through it
+        (sel,) = jnp.nonzero(need, size=E, fill_value=n_lanes)
+        valid = sel < n_lanes
+        sel_c = jnp.minimum(sel, n_lanes - 1)
+        sub = _take(lanes, sel_c)
+        sub_st = _take(st, sel_c)
+        sub_st["k"] = jnp.moveaxis(k_soa[:, :, sel_c], -1, 0)
+        sub_st["valid"] = valid
+        sub_new, fin, res = jax.lax.cond(go, events, no_events, sub, sub_st, head)
+        dest = jnp.where(fin, sub.cell, n)
+        out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
+                                     res)
+        head = head + jnp.sum(fin).astype(jnp.int32)
+        lanes = _put(lanes, jnp.where(valid & go, sel, n_lanes), sub_new)
+        handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
             stats.iterations + 1,
-            stats.busy_lane_iterations + jnp.sum(st["running"]),
-            stats.accepted_steps + jnp.sum(st["running"] & st["keep"]),
-            stats.deferred + jnp.maximum(jnp.sum(need) - E, 0))
+            stats.busy_lane_iterations + jnp.sum(st["running"] & ~st["need"]) + handled,
+            stats.accepted_steps + jnp.sum(st["running"] & st["keep"] & ~st["need"])
+            + handled,
+            stats.deferred + jnp.where(go, jnp.maximum(n_need - E, 0), n_need))
         return lanes, out, head, stats
 
-    _, out, _, stats = jax.lax.while_loop(cond, body, (lanes, out0, head0, stats0))
+    _, out, _, stats = jax.lax.while_loop(cond, body,
+                                          (lanes, out0, head0, stats0))
     return out, stats
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+def _put(tree, idx, sub):
+    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, sub)

@@ -5,12 +5,16 @@ output.
 wide `vmap` on the CPU those become many tiny batched matrix products (about 1.2 us per
 lane-step measured here). This step spells the six stage combinations out as plain
 elementwise arithmetic on the same coefficients (`diffrax.Tsit5.tableau`), so XLA fuses
-a lane-step into a few loops. Its dense output is `diffrax.Tsit5.interpolation_cls`.
+a lane-step into a few loops; an optimisation barrier after each vector-field
+evaluation keeps XLA from fusing a stage into every later stage that reads it (which
+evaluates the vector field again there). Its dense output is
+`diffrax.Tsit5.interpolation_cls`.
 """
 
 from __future__ import annotations
 
 import diffrax
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -41,7 +45,9 @@ def step(f, t0, y0, dt, f0, args):
     ks = [f0]
     for i, row in enumerate(_A):
         yi = _comb(y0, dt, row, ks)
-        ks.append(f(t0 + _C[i] * dt, yi, args))
+        # a barrier per stage: without it XLA:CPU fuses a stage into each of the later
+        # stages that read it and evaluates the vector field again there
+        ks.append(jax.lax.optimization_barrier(f(t0 + _C[i] * dt, yi, args)))
     # FSAL: the last stage is evaluated at the solution, y1 = y0 + dt sum(b_i k_i)
     y1 = yi
     y_err = dt * sum(e * k for e, k in zip(_E, ks, strict=True) if e != 0.0)
