@@ -38,7 +38,13 @@ def main():
     ap.add_argument("--check-steps", type=int, default=100)
     args = ap.parse_args()
     if not args.dv > 0:
-        raise SystemExit("--dv must be > 0")
+        raise SystemExit(f"--dv must be > 0 m/s, got {args.dv}")
+    if not args.to > 1.0:
+        raise SystemExit(f"--to must be above the start speed 1.0 m/s, got {args.to}")
+    if not 0 < args.l0_target < 1.0:
+        raise SystemExit(f"--l0-target must be in (0, l0 = 1) m, got {args.l0_target}")
+    if args.iterations < 1 or args.check_steps < 1:
+        raise SystemExit("--iterations and --check-steps must be >= 1")
 
     import jax.numpy as jnp
     import numpy as np
