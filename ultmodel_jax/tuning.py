@@ -456,10 +456,15 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     ref = problem.ref
     aux, grad, dz = _value_and_grad(problem, jnp.asarray(u), jnp.asarray(z0))
     cycle0 = _cycle_from_aux(aux, section, tol)
-    if cycle0.result != CycleResult.CONVERGED or not np.isfinite(float(aux["total"])):
+    if cycle0.result != CycleResult.CONVERGED:
         raise ValueError(f"no cycle to tune from z0: Newton gave {cycle0.result.label} "
-                         f"(residual {cycle0.residual:.3g}, objective "
-                         f"{float(aux['total']):.4g})")
+                         f"(residual {cycle0.residual:.3g})")
+    if not np.isfinite(float(aux["total"])):
+        raise ValueError(
+            "the objective is not finite at the start cycle (residual "
+            f"{cycle0.residual:.3g}): the perturbed start of the robustness term falls "
+            "within its hops, or the lift-off margin is violated (foot_stuck); lower "
+            "the perturbation or drop that term")
     values0 = _float_values(names, ref, params, u)
     speed0 = float(aux["speed"])
 
