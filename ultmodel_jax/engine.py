@@ -21,8 +21,9 @@ arithmetic depends only on its own cell: steps to fall and result codes do not d
 on the batch a cell runs in (lane count, chunk size, devices), and the states agree
 closely but not bitwise (8.4e-12 measured on the last apex after 20 steps, alone vs in
 a 16-lane pool; 3.3e-12 for the previous engine: the rounding can depend on the lane
-count and on which lane of the vectorised program a cell runs in). The same configuration is deterministic, so a
-rerun, a resumed run or a multi-process run gives a byte-identical file. Sweeps use at
+count and on which lane of the vectorised program a cell runs in). The same
+configuration is deterministic, so a rerun, a resumed run or a multi-process run gives
+a byte-identical file. Sweeps use at
 least 2 lanes (a one-lane program is compiled differently). Results agree with
 `simulate` to solver tolerance, not bitwise: the engine carries the step size across a
 transition, where `diffeqsolve` re-selects it.
