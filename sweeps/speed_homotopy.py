@@ -53,16 +53,18 @@ def main():
     from ultmodel_jax import tuning
     from ultmodel_jax.cli import use_all_cpu_cores
     from ultmodel_jax.cycles import newton_fixed_point
+    from ultmodel_jax.figures import STABLE_GUESS, STABLE_PARAMS, STABLE_SETPOINT
 
     use_all_cpu_cores()
-    p = u.Params(c=3800.0, d_vpp=0.1)
-    z = np.array([1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462])
-    fp = newton_fixed_point(z, p, u.Setpoints(2.5, 0.05))
+    p = u.Params(**STABLE_PARAMS)
+    xd_start, l0_start = STABLE_SETPOINT
+    fp = newton_fixed_point(np.array(STABLE_GUESS), p, u.Setpoints(xd_start, l0_start))
     if not bool(fp.converged):
         raise SystemExit("the start cycle did not converge")
     z = np.asarray(fp.z)
-    v0, l0_start = 1.0, 0.05
-    p = dataclasses.replace(p, phi0=jnp.asarray(float(p.phi0) + float(p.K) * (2.5 - v0)))
+    v0 = 1.0
+    p = dataclasses.replace(p, phi0=jnp.asarray(float(p.phi0)
+                                                + float(p.K) * (xd_start - v0)))
     s = u.Setpoints(v0, l0_start)
     obj = tuning.Objective.parse(args.objective)
     gains = tuple(args.gains.split(","))
