@@ -289,8 +289,8 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
     waits; then up to `event_slots` of them get event handling at once. Waiting never
     changes a lane's arithmetic, only when its event is handled; a waiting lane
     re-evaluates its (identical) step, and those lane-steps count as idle.
-    Returns `(CellResult with a leading cell axis,
-    PoolStats)`. Pure JAX; traced with `dynamics.vectorised_trig`."""
+    Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX; traced with
+    `dynamics.vectorised_trig`."""
     with dyn.vectorised_trig():
         return _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch)
 
@@ -311,6 +311,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     head0 = jnp.asarray(min(n_lanes, n), jnp.int32)
     zero = jnp.asarray(0, jnp.int64)
     stats0 = PoolStats(zero, zero, zero, zero)
+
     def cond(c):
         return jnp.any(c[0].cell >= 0)
 
@@ -369,8 +370,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
             stats.deferred + jnp.where(go, jnp.maximum(n_need - E, 0), n_need))
         return lanes, out, head, stats
 
-    _, out, _, stats = jax.lax.while_loop(cond, body,
-                                          (lanes, out0, head0, stats0))
+    _, out, _, stats = jax.lax.while_loop(cond, body, (lanes, out0, head0, stats0))
     return out, stats
 
 
