@@ -14,7 +14,9 @@ lanes, a mixed grid.
 prints `us_per_lane_hop` (run time / simulated hops, a hop = one step completed or the
 step a fall ended in), `jit_s`, `run_s`, `lane_efficiency`, `survivor_fraction`,
 `scipy_us_per_lane_hop` (tests/reference_model.py, DOP853 at the same rtol 1e-9 / atol
-1e-10, serial, on a subsample) and `ratio_vs_scipy`.
+1e-10, serial, on a subsample) and `ratio_vs_scipy`. `--solver Dopri8 --rtol 1e-11
+--atol 1e-12` runs the engine with another diffrax solver and tolerances (the SciPy
+reference stays at 1e-9 / 1e-10).
 """
 
 from __future__ import annotations
@@ -45,12 +47,17 @@ def main(argv=None):
     ap.add_argument("--scipy-cells", type=int, default=4)
     ap.add_argument("--half-width", type=float, default=0.04,
                     help="offset range: d_y_c +- W (m), d_xd_c +- 10 W (m/s)")
+    ap.add_argument("--solver", choices=("Tsit5", "Dopri5", "Dopri8"), default="Tsit5",
+                    help="the engine's solver (diffrax), default Tsit5")
+    ap.add_argument("--rtol", type=float, default=1e-9)
+    ap.add_argument("--atol", type=float, default=1e-10)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
     from ultmodel_jax.cli import use_all_cpu_cores
 
     use_all_cpu_cores()
+    import diffrax
     import jax
     import numpy as np
 
@@ -74,8 +81,11 @@ def main(argv=None):
     x_star = np.asarray(x_star)
     h = args.half_width
     axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_xd_c": f"{-10 * h}:{10 * h}:{n_axis}"}
+    opts = u.SolverOptions(solver=getattr(diffrax, args.solver)(), rtol=args.rtol,
+                           atol=args.atol)
     ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
-                           n_steps=n_steps, lanes=lanes, progress=not args.json)
+                           n_steps=n_steps, lanes=lanes, progress=not args.json,
+                           opts=opts)
     sf = ds.steps_to_fall.values
     survivors = float(np.mean(sf >= n_steps))
 
@@ -128,8 +138,11 @@ def main(argv=None):
         "cpu": platform.processor() or platform.machine(),
         "cycle_max_abs_multiplier": float(np.max(np.abs(np.asarray(fp.multipliers)))),
         "newton_s": newton_s,
-        "rtol": 1e-9,
-        "atol": 1e-10,
+        "solver": args.solver,
+        "rtol": args.rtol,
+        "atol": args.atol,
+        "scipy_rtol": 1e-9,
+        "scipy_atol": 1e-10,
     }
     if args.json:
         print(json.dumps(out))

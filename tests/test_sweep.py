@@ -1,10 +1,10 @@
 """Steps-to-fall sweeps: the lane-refill engine against `simulate`, batch independence,
 resume after interruption, bad grids, multiple devices and processes.
 
-References: `simulate` (diffrax diffeqsolve per segment) cell by cell: same steps to
-fall and result codes, last apex state within 1e-6 (both at rtol 1e-9; the engine keeps
-the step size across a transition where diffeqsolve re-selects it, so they are not
-bitwise equal).
+References: `simulate` (diffrax diffeqsolve per segment) cell by cell, with the same
+solver (the default Tsit5, and Dopri5): same steps to fall and result codes,
+last apex state within 1e-6 (both at rtol 1e-9; the engine keeps the step size across a
+transition where diffeqsolve re-selects it, so they are not bitwise equal).
 
 Batch independence: a cell alone, in batches with other lane counts and chunk sizes,
 or on two devices gives exactly the same steps to fall and result code, and states
@@ -18,6 +18,7 @@ import socket
 import subprocess
 import sys
 
+import diffrax
 import numpy as np
 import pytest
 from conftest import MULTI_STEP_START
@@ -37,16 +38,16 @@ def small():
     return ds, stats
 
 
-def test_sweep_equals_simulate_per_cell(small):
-    ds, stats = small
+def _check_against_simulate(ds, opts):
     assert ds.steps_to_fall.dims == ("d_y_c", "d_thetad")
     assert int(ds.steps_to_fall.max()) >= 3  # several steps really happen
+    assert ds.attrs["solver_solver"] == type(opts.solver).__name__
     for i, dy in enumerate(ds.d_y_c.values):
         for j, dth in enumerate(ds.d_thetad.values):
             x0 = MULTI_STEP_START.copy()
             x0[1] += dy
             x0[9] += dth
-            sim = u.simulate(x0, P, S, n_steps=10)
+            sim = u.simulate(x0, P, S, n_steps=10, opts=opts)
             assert int(ds.steps_to_fall[i, j]) == int(sim.steps_completed)
             assert int(ds.result[i, j]) == int(sim.result)
             k = int(sim.steps_completed) - (int(sim.result) == Result.COMPLETED)
@@ -56,7 +57,26 @@ def test_sweep_equals_simulate_per_cell(small):
                 np.testing.assert_allclose(ds.apex_state[i, j].values,
                                            np.asarray(sim.apex.state[last]), atol=1e-6)
             assert k >= 0
+
+
+def test_sweep_equals_simulate_per_cell(small):
+    ds, stats = small
+    _check_against_simulate(ds, u.SolverOptions())
     assert 0 < stats.lane_efficiency <= 1
+
+
+def test_sweep_with_another_solver_equals_simulate_with_it():
+    # the engine runs the tableau of `opts.solver` (and records it), not always Tsit5
+    opts = u.SolverOptions(solver=diffrax.Dopri5())
+    ds, stats = steps_to_fall(AXES, P, S, opts=opts, **KW)
+    _check_against_simulate(ds, opts)
+    assert 0 < stats.lane_efficiency <= 1
+
+
+@pytest.mark.parametrize("solver", [diffrax.Kvaerno5(), diffrax.Heun()])
+def test_unsupported_solver_is_a_clear_error(solver):
+    with pytest.raises(ValueError, match="solver option 'solver'"):
+        steps_to_fall(AXES, P, S, opts=u.SolverOptions(solver=solver), **KW)
 
 
 def _same_cells(a, b):

@@ -4,14 +4,15 @@ lane refill.
 `simulate` solves each segment with `diffrax.diffeqsolve`; under `vmap` every lane then
 waits for the slowest lane of every segment, and for the slowest run of the batch. The
 engine instead runs a single `lax.while_loop` whose body is *one solver step for every
-lane*: an unrolled Tsit5 step on diffrax's tableau (`rk.step`), diffrax's
+lane*: an unrolled explicit RK step on the tableau of the chosen diffrax solver
+(`rk.step`; Dopri8 by default for sweeps, Tsit5, Dopri5), diffrax's
 `PIDController.adapt_step_size`, and event detection by sign change, computed for all
 lanes at once in struct-of-arrays layout (`_soa_step`). A lane whose step crossed an
-event (about 1 % per iteration) waits, state frozen, until enough lanes wait (three
-quarters of the event buffer, or every running lane); then they are gathered into the
-small buffer, where `optimistix.Newton` locates each event on diffrax's Tsit5 dense
-interpolant, the transition is applied, and a lane whose run finished (fall or N
-steps) writes its result and takes the next cell of the queue. So no lane idles while
+event (1-4 % per iteration) waits, state frozen, until enough lanes wait (part of the
+event buffer, or every running lane); then they are gathered into the small buffer,
+where `optimistix.Newton` locates each event on the solver's dense interpolant, the
+transition is applied, and a lane whose run finished (fall or N steps) writes its
+result and takes the next cell of the queue. So no lane idles while
 work is left (lane-use efficiency is reported; waiting lane-steps count as idle), and
 the costly event work is paid neither by every lane nor in every iteration. A waiting
 lane re-evaluates the same step (same inputs, same result).
@@ -127,7 +128,7 @@ def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
     # than diffrax's initial-step selection.
     dt0 = jnp.asarray(INITIAL_DT, jnp.float64)
     _, pid_state = _pid(opts).init(_TERM, 0.0, th.t_phase_max, x0, dt0, args,
-                                   opts.solver.func, rk.ERROR_ORDER)
+                                   opts.solver.func, rk.tableau(opts.solver).error_order)
     in_range = (i >= 0) & (i < n)
     return Lane(
         hs=hs,
@@ -151,13 +152,13 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     computed in struct-of-arrays layout.
 
     Under `vmap` the lane state is `(lanes, 10)`: each state component is a strided
-    column. Here the Tsit5 step, the vector field and the event functions run on
+    column. Here the RK step, the vector field and the event functions run on
     `(10, lanes)` arrays (each component a contiguous row; the model's functions are
     elementwise, so they accept it as is): the Tsit5 step of 512 lanes measured
     0.31-0.37 us per lane this way against 0.54-0.78 us vmapped (this CPU, noisy).
     Per lane the arithmetic is that of a per-lane step; diffrax's step-size controller
     is vmapped over the lane axis (it reduces over the state). The stage increments
-    `k` stay `(7, 10, lanes)`: only the event path reads them, for its few lanes."""
+    `k` stay `(stages, 10, lanes)`: only the event path reads them, for its few lanes."""
     hs = lanes.hs
     running = (lanes.cell >= 0) & ~hs.done
     args = _args(hs, lanes.params, lanes.setpoints, lanes.thresholds)
@@ -166,12 +167,13 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     t1 = jnp.minimum(t0 + lanes.dt, t_lim)
     t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
     x = hs.x.T
+    tab = rk.tableau(opts.solver)
     y1, y_err, f1, k = jax.lax.optimization_barrier(
-        rk.step(ctl.vector_field, t0, x, t1 - t0, lanes.f0.T, args))
+        rk.step(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0.T, args))
     pid = _pid(opts)
     keep, next_t0, next_t1, _, pid_state, _ = jax.vmap(
         lambda a, b, y0, y, e, ps: pid.adapt_step_size(a, b, y0, y, None, e,
-                                                       rk.ERROR_ORDER, ps),
+                                                       tab.error_order, ps),
         in_axes=(0, 0, 1, 1, 1, 0))(t0, t1, x, y1, y_err, lanes.pid_state)
     finite = jnp.all(jnp.isfinite(y1), axis=0)
     keep = keep & finite
@@ -227,7 +229,8 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
     whether its run finished."""
     hs = L.hs
     args = _args(hs, L.params, L.setpoints, L.thresholds)
-    interp = rk.Interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x, y1=st["y1"], k=st["k"])
+    interp = rk.tableau(opts.solver).interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x,
+                                                   y1=st["y1"], k=st["k"])
     trig = st["trig"]
 
     def g(t, _):
@@ -283,11 +286,11 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
              event_slots: int | None = None, event_batch: int | None = None):
     """Run every cell of `cells` (leading axis) with `n_lanes` lanes and lane refill.
 
-    A lane whose step crossed an event (about 1 % of lanes per iteration) waits, with
-    its state frozen, until `event_batch` lanes wait (default three quarters of the
-    `event_slots`, which default to `n_lanes // 32`, at least 8) or every running lane
-    waits; then up to `event_slots` of them get event handling at once. Waiting never
-    changes a lane's arithmetic, only when its event is handled; a waiting lane
+    A lane whose step crossed an event (about 1 % of lanes per iteration with Tsit5,
+    4 % with Dopri8) waits, with its state frozen, until `event_batch` lanes wait or
+    every running lane waits (defaults: `default_event_slots`); then up to
+    `event_slots` of them get event handling at once. Waiting never changes a lane's
+    arithmetic, only when its event is handled; a waiting lane
     re-evaluates its (identical) step, and those lane-steps count as idle.
     Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX; traced with
     `dynamics.vectorised_trig`."""
@@ -295,10 +298,28 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
         return _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch)
 
 
+def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
+                        event_batch=None) -> tuple[int, int]:
+    """`(event_slots, event_batch)` for `n_lanes` lanes, defaults filled in.
+
+    A high-order solver takes longer steps, so more lanes cross an event per
+    iteration: with `Dopri8` (14 stages) the slots default to a quarter of the lanes
+    and the batch to half the slots; with `Tsit5`-sized tableaus (7 stages) to
+    `n_lanes // 32` (at least 8) and three quarters. Measured on the benchmark's basin
+    map (2048 cells, 512 lanes, one CPU device): Dopri8 258-269 us per lane-hop with
+    128 or 256 slots, 292 with 64, 439 with 16; Tsit5 587 with 16 slots, 700 with 64."""
+    high = rk.tableau(opts.solver).stages > 7
+    if event_slots is None:
+        event_slots = max(8, n_lanes // (4 if high else 32))
+    e = max(1, min(n_lanes, int(event_slots)))
+    if event_batch is None:
+        event_batch = e // 2 if high else (3 * e) // 4
+    return e, max(1, min(e, int(event_batch)))
+
+
 def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     n = cells.x0.shape[0]
-    E = min(n_lanes, max(8, n_lanes // 32) if event_slots is None else event_slots)
-    B = max(1, (3 * E) // 4) if event_batch is None else min(E, event_batch)
+    E, B = default_event_slots(n_lanes, opts, event_slots, event_batch)
     lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
         jnp.arange(n_lanes, dtype=jnp.int32))
     out0 = CellResult(

@@ -1,30 +1,68 @@
-"""An unrolled Tsit5 step for the sweep engine, with diffrax's own tableau and dense
-output.
+"""An unrolled explicit Runge-Kutta step for the sweep engine, with diffrax's own
+tableaus and dense output.
 
-`diffrax.Tsit5.step` builds its stages with a scan and tensor contractions; under a
-wide `vmap` on the CPU those become many tiny batched matrix products (about 1.2 us per
-lane-step measured here). This step spells the six stage combinations out as plain
-elementwise arithmetic on the same coefficients (`diffrax.Tsit5.tableau`), so XLA fuses
-a lane-step into a few loops; an optimisation barrier after each vector-field
+`diffrax`'s explicit RK solvers build their stages with a scan and tensor contractions;
+under a wide `vmap` on the CPU those become many tiny batched matrix products (about
+1.2 us per lane-step measured here for Tsit5). This step spells the stage combinations
+out as plain elementwise arithmetic on the same coefficients (`solver.tableau`), so XLA
+fuses a lane-step into a few loops; an optimisation barrier after each vector-field
 evaluation keeps XLA from fusing a stage into every later stage that reads it (which
-evaluates the vector field again there). Its dense output is
-`diffrax.Tsit5.interpolation_cls`.
+evaluates the vector field again there). Its dense output is the solver's own
+`interpolation_cls`.
+
+Supported: diffrax's explicit RK solvers whose tableau is first-same-as-last with the
+last stage at the solution (`Tsit5`, `Dopri5`, `Dopri8`, `Bosh3`).
 """
 
 from __future__ import annotations
+
+import functools
 
 import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-_TAB = diffrax.Tsit5.tableau
-_A = [tuple(float(v) for v in row) for row in _TAB.a_lower]
-_C = tuple(float(v) for v in _TAB.c)
-_B = tuple(float(v) for v in _TAB.b_sol)
-_E = tuple(float(v) for v in _TAB.b_error)
-ERROR_ORDER = 5
-Interpolation = diffrax.Tsit5.interpolation_cls
+
+class ERK:
+    """The coefficients of one solver, as Python floats (a static, hashable value)."""
+
+    def __init__(self, solver):
+        name = type(solver).__name__
+        tab = getattr(type(solver), "tableau", None)
+        if not isinstance(solver, diffrax.AbstractERK) or tab is None:
+            raise ValueError(
+                f"solver option 'solver' must be one of diffrax's explicit Runge-Kutta "
+                f"solvers (e.g. diffrax.Tsit5(), diffrax.Dopri5(), diffrax.Dopri8()) for "
+                f"the sweep engine, got {name}")
+        a = [tuple(float(v) for v in row) for row in tab.a_lower]
+        b = tuple(float(v) for v in tab.b_sol)
+        c = tuple(float(v) for v in tab.c)
+        fsal = (bool(tab.fsal) and np.isclose(c[-1], 1.0) and b[-1] == 0.0
+                and np.allclose(a[-1], b[:-1]))
+        if not fsal:
+            raise ValueError(
+                f"solver option 'solver': the sweep engine needs a first-same-as-last "
+                f"tableau whose last stage is the solution (Tsit5, Dopri5, Dopri8, "
+                f"Bosh3), got {name}")
+        self.name = name
+        self.a, self.c = a, c
+        self.e = tuple(float(v) for v in tab.b_error)
+        self.stages = len(a) + 1
+        self.error_order = int(solver.error_order(diffrax.ODETerm(lambda t, y, p: y)))
+        self.interpolation = type(solver).interpolation_cls
+
+
+@functools.cache
+def erk(solver_type) -> ERK:
+    return ERK(solver_type())
+
+
+def tableau(solver) -> ERK:
+    """The `ERK` coefficients of a diffrax solver instance (cached by solver type)."""
+    if not isinstance(solver, diffrax.AbstractERK):
+        return ERK(solver)  # raises the clear error
+    return erk(type(solver))
 
 
 def _comb(y, dt, coeffs, ks):
@@ -36,24 +74,19 @@ def _comb(y, dt, coeffs, ks):
     return y + dt * acc
 
 
-def step(f, t0, y0, dt, f0, args):
-    """One Tsit5 step of size `dt` from `(t0, y0)` with `f0 = f(t0, y0)` (FSAL).
+def step(tab: ERK, f, t0, y0, dt, f0, args):
+    """One step of size `dt` from `(t0, y0)` with `f0 = f(t0, y0)` (FSAL).
 
     Returns `(y1, y_error, f1, k)`: `f1 = f(t1, y1)` is the next step's `f0`; `k`
-    (7, n) are the stage increments `dt * f_i`, the dense-output data diffrax's
-    `Tsit5.interpolation_cls(t0=, t1=, y0=, y1=, k=)` expects."""
+    (stages, ...) are the stage increments `dt * f_i`, the dense-output data diffrax's
+    `interpolation_cls(t0=, t1=, y0=, y1=, k=)` expects."""
     ks = [f0]
-    for i, row in enumerate(_A):
+    for i, row in enumerate(tab.a):
         yi = _comb(y0, dt, row, ks)
         # a barrier per stage: without it XLA:CPU fuses a stage into each of the later
         # stages that read it and evaluates the vector field again there
-        ks.append(jax.lax.optimization_barrier(f(t0 + _C[i] * dt, yi, args)))
+        ks.append(jax.lax.optimization_barrier(f(t0 + tab.c[i] * dt, yi, args)))
     # FSAL: the last stage is evaluated at the solution, y1 = y0 + dt sum(b_i k_i)
     y1 = yi
-    y_err = dt * sum(e * k for e, k in zip(_E, ks, strict=True) if e != 0.0)
+    y_err = dt * sum(e * k for e, k in zip(tab.e, ks, strict=True) if e != 0.0)
     return y1, y_err, ks[-1], dt * jnp.stack(ks)
-
-
-# the FSAL structure this step relies on
-assert len(_A) == 6 and np.isclose(_C[-1], 1.0) and np.allclose(_A[-1], _B[:-1])
-assert _B[-1] == 0.0

@@ -8,6 +8,13 @@ lane-refill engine (`engine.run_pool`) in chunks, sharded over all local devices
 With `out=FILE.nc` every finished chunk is saved to `FILE.nc.parts/`, so a rerun after
 an interruption continues where it stopped; `FILE.nc` appears only when complete
 (atomic rename, attribute `complete = 1`).
+
+Solver: `opts.solver` may be any of diffrax's first-same-as-last explicit RK solvers
+(`engine`); the default is simulate's, Tsit5 at the paper's tolerances. Dopri8 takes
+about 6x fewer steps per hop at rtol 1e-9 and runs a sweep about 2x faster, but there
+its apex states are off by up to 1.3e-6 from a tight reference (Tsit5: 3e-8), and one
+knife-edge cell of nine in the test grid changed its steps to fall; at rtol 1e-11, where
+its accuracy matches Tsit5's at 1e-9, it was only 1.28x faster (`README`, Performance).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__
+from . import __version__, rk
 from .dynamics import STATE_NAMES
 from .engine import Cells, run_pool
 from .params import (
@@ -145,6 +152,9 @@ def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
     opts = SolverOptions() if opts is None else opts
+    if not isinstance(opts, SolverOptions):
+        raise ValueError(f"opts must be a SolverOptions, got {type(opts).__name__}")
+    rk.tableau(opts.solver)  # a clear error for a solver the engine cannot run
     validate(params, setpoints, thresholds)
     if isinstance(axes, dict):
         axes = list(axes.items())
@@ -337,7 +347,8 @@ def steps_to_fall(
 
     Returns `(xarray.Dataset, SweepStats)`. With `out`, results are saved per chunk
     and the run is resumable (see module docstring). `lanes` per device; a chunk is
-    `chunk_per_device` cells per device (default `4 * lanes`)."""
+    `chunk_per_device` cells per device (default `4 * lanes`). `opts`: the solver
+    (default `SolverOptions()`: Tsit5, rtol 1e-9, atol 1e-10)."""
     spec = make_spec(axes, params, setpoints, thresholds, start, state, n_steps, opts,
                      phi_d0)
     if not (isinstance(lanes, int) and lanes >= 1):
