@@ -5,7 +5,7 @@ lane refill.
 waits for the slowest lane of every segment, and for the slowest run of the batch. The
 engine instead runs a single `lax.while_loop` whose body is *one solver step for every
 lane*: an unrolled explicit RK step on the tableau of the chosen diffrax solver
-(`rk.step`; Tsit5 by default, or Dopri5, Dopri8, Bosh3), diffrax's
+(`rk.step`; Tsit5 by default, or e.g. Dopri5, Dopri8), diffrax's
 `PIDController.adapt_step_size`, and event detection by sign change, computed for all
 lanes at once in struct-of-arrays layout (`_soa_step`). A lane whose step crossed an
 event (1-4 % per iteration) waits, state frozen, until enough lanes wait (part of the

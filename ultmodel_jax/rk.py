@@ -11,7 +11,8 @@ evaluates the vector field again there). Its dense output is the solver's own
 `interpolation_cls`.
 
 Supported: diffrax's explicit RK solvers whose tableau is first-same-as-last with the
-last stage at the solution (`Tsit5`, `Dopri5`, `Dopri8`, `Bosh3`).
+last stage at the solution: `Tsit5` and `Dopri5` are tested against `simulate`; `Dopri8` was
+measured (README); others of that form (e.g. `Bosh3`) are accepted but untested.
 """
 
 from __future__ import annotations
