@@ -8,7 +8,7 @@ transition where diffeqsolve re-selects it, so they are not bitwise equal).
 
 Batch independence: a cell alone, in batches with other lane counts and chunk sizes,
 or on two devices gives exactly the same steps to fall and result code, and states
-equal to 1e-10 (measured differences are <= 3e-13: last bits that depend on which lane
+equal to 1e-10 (measured up to 8.4e-12 after 20 steps: last bits that depend on which lane
 of the vectorised program a cell runs in). The same sweep run again, resumed, or split
 over processes (same chunking) gives a byte-identical file.
 """
