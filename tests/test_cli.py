@@ -90,7 +90,7 @@ def test_sweep_and_plot_sweep(tmp_path, capsys):
     out = str(tmp_path / "s.nc")
     code, stdout, _ = run_cli(["sweep", "--xd-des", "4:5:2", "--l0-des", "0.05:0.1:2",
                                "--axis", "K=0.1,0.2", "--steps", "3", "--lanes", "4",
-                               "--out", out, "--json"], capsys)
+                               "--solver", "Dopri5", "--out", out, "--json"], capsys)
     assert code == 0
     d = json.loads(stdout)
     assert d["cells"] == 8 and 0 <= d["stats"]["lane_efficiency"] <= 1
@@ -99,11 +99,14 @@ def test_sweep_and_plot_sweep(tmp_path, capsys):
     ds = open_sweep(out)
     assert ds.steps_to_fall.dims == ("xd_c_des", "l0_des", "K")
     assert ds.xd_c_des.attrs["units"] == "m/s"
+    assert ds.attrs["solver_solver"] == "Dopri5" and ds.attrs["solver_rtol"] == 1e-9
     png = tmp_path / "s.png"
     code, _, _ = run_cli(["plot-sweep", out, "--out", str(png), "--isel", "K=1"], capsys)
     assert code == 0 and png.stat().st_size > 10000
     code, _, err = run_cli(["sweep", "--xd-des", "5:4:3", "--out", out], capsys)
     assert code == 2 and "xd_c_des" in err
+    code, _, err = run_cli(["sweep", "--rtol", "-1", "--out", out], capsys)
+    assert code == 2 and "'rtol' must be a float > 0" in err
     code, _, err = run_cli(["plot-sweep", str(tmp_path / "none.nc"), "--out", str(png)],
                            capsys)
     assert code == 2 and "no such sweep file" in err

@@ -194,10 +194,17 @@ def cmd_sweep(args):
     if args.state is not None:
         state, _ = _state(args, p, s)
     try:
+        import diffrax
+
+        from .solver import SolverOptions
+
+        opts = SolverOptions(solver=getattr(diffrax, args.solver)(), rtol=args.rtol,
+                             atol=args.atol)
         ds, st = steps_to_fall(axes, p, s, t, start=args.start or "upright", state=state,
                                phi_d0=args.phi_d, n_steps=args.steps, out=args.out,
                                lanes=args.lanes, chunk_per_device=args.chunk,
-                               progress=not args.no_progress and not args.json)
+                               progress=not args.no_progress and not args.json,
+                               opts=opts)
     except ValueError as e:
         raise CLIError(str(e)) from None
     sf = ds.steps_to_fall.values
@@ -431,6 +438,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--chunk", type=int, default=None,
                     help="cells per device per chunk (resume granularity), default "
                          "4 x lanes")
+    sw.add_argument("--solver", choices=("Tsit5", "Dopri5", "Dopri8"), default="Tsit5",
+                    help="diffrax solver of the sweep engine, default Tsit5 (Dopri8: "
+                         "about 2x faster at rtol 1e-9 but less accurate; README)")
+    sw.add_argument("--rtol", type=float, default=1e-9,
+                    help="relative tolerance, default 1e-9 (the paper's)")
+    sw.add_argument("--atol", type=float, default=1e-10,
+                    help="absolute tolerance, default 1e-10 (the paper's)")
     sw.add_argument("--no-progress", action="store_true")
     sw.add_argument("--json", action="store_true", help="print a JSON summary")
     sw.add_argument("--coordinator", default=None,
