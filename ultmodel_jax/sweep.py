@@ -12,9 +12,10 @@ an interruption continues where it stopped; `FILE.nc` appears only when complete
 Solver: `opts.solver` may be any of diffrax's first-same-as-last explicit RK solvers
 (`engine`); the default is simulate's, Tsit5 at the paper's tolerances. Dopri8 takes
 about 6x fewer steps per hop at rtol 1e-9 and runs a sweep about 2x faster, but there
-its apex states are off by up to 1.3e-6 from a tight reference (Tsit5: 3e-8), and one
-knife-edge cell of nine in the test grid changed its steps to fall; at rtol 1e-11, where
-its accuracy matches Tsit5's at 1e-9, it was only 1.28x faster (`README`, Performance).
+its apex states are off by up to 1.3e-6 from a tight reference (Tsit5: 2.6e-8), and
+one knife-edge cell of nine in the test grid changed its steps to fall; at rtol 1e-11,
+where its accuracy matches Tsit5's at 1e-9, it was only about 1.3x faster (README,
+"Solver choice").
 """
 
 from __future__ import annotations
