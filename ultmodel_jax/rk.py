@@ -22,11 +22,10 @@ import functools
 import diffrax
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 
 class ERK:
-    """The coefficients of one solver, as Python floats (a static, hashable value)."""
+    """The coefficients of one solver as Python floats (compile-time constants)."""
 
     def __init__(self, solver):
         name = type(solver).__name__
@@ -39,8 +38,8 @@ class ERK:
         a = [tuple(float(v) for v in row) for row in tab.a_lower]
         b = tuple(float(v) for v in tab.b_sol)
         c = tuple(float(v) for v in tab.c)
-        fsal = (bool(tab.fsal) and np.isclose(c[-1], 1.0) and b[-1] == 0.0
-                and np.allclose(a[-1], b[:-1]))
+        # exactly: the step returns the last stage's input as the solution
+        fsal = bool(tab.fsal) and c[-1] == 1.0 and b[-1] == 0.0 and a[-1] == b[:-1]
         if not fsal:
             raise ValueError(
                 f"solver option 'solver': the sweep engine needs a first-same-as-last "
