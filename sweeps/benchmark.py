@@ -40,24 +40,26 @@ PRESETS = {  # (cells per axis, steps)
 GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
 
 
+SCIPY_RTOL, SCIPY_ATOL = 1e-9, 1e-10  # the reference's tolerances (the paper's)
+
+
 def main(argv=None):
+    from ultmodel_jax.cli import SWEEP_SOLVERS, sweep_solver_options, use_all_cpu_cores
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", choices=PRESETS, default="small")
     ap.add_argument("--lanes", type=int, default=None, help="lanes per device")
     ap.add_argument("--scipy-cells", type=int, default=4)
     ap.add_argument("--half-width", type=float, default=0.04,
                     help="offset range: d_y_c +- W (m), d_xd_c +- 10 W (m/s)")
-    ap.add_argument("--solver", choices=("Tsit5", "Dopri5", "Dopri8"), default="Tsit5",
+    ap.add_argument("--solver", choices=SWEEP_SOLVERS, default="Tsit5",
                     help="the engine's solver (diffrax), default Tsit5")
     ap.add_argument("--rtol", type=float, default=1e-9)
     ap.add_argument("--atol", type=float, default=1e-10)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
-    from ultmodel_jax.cli import use_all_cpu_cores
-
     use_all_cpu_cores()
-    import diffrax
     import jax
     import numpy as np
 
@@ -81,8 +83,7 @@ def main(argv=None):
     x_star = np.asarray(x_star)
     h = args.half_width
     axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_xd_c": f"{-10 * h}:{10 * h}:{n_axis}"}
-    opts = u.SolverOptions(solver=getattr(diffrax, args.solver)(), rtol=args.rtol,
-                           atol=args.atol)
+    opts = sweep_solver_options(args.solver, args.rtol, args.atol)
     ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
                            n_steps=n_steps, lanes=lanes, progress=not args.json,
                            opts=opts)
@@ -102,8 +103,8 @@ def main(argv=None):
         x0[1] += float(ds.d_y_c[i])
         x0[5] += float(ds.d_xd_c[j])
         t = time.perf_counter()
-        events, res = simulate_ref(x0, rp, n_steps, phi_d0=float(phi_star), rtol=1e-9,
-                                   atol=1e-10)
+        events, res = simulate_ref(x0, rp, n_steps, phi_d0=float(phi_star), rtol=SCIPY_RTOL,
+                                   atol=SCIPY_ATOL)
         t_ref += time.perf_counter() - t
         n_td = sum(e[0] == "touchdown" for e in events)
         steps = max(n_td - 1, 0)
@@ -141,8 +142,8 @@ def main(argv=None):
         "solver": args.solver,
         "rtol": args.rtol,
         "atol": args.atol,
-        "scipy_rtol": 1e-9,
-        "scipy_atol": 1e-10,
+        "scipy_rtol": SCIPY_RTOL,
+        "scipy_atol": SCIPY_ATOL,
     }
     if args.json:
         print(json.dumps(out))

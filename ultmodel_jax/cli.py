@@ -171,6 +171,20 @@ def cmd_animate(args):
     return 0
 
 
+SWEEP_SOLVERS = ("Tsit5", "Dopri5", "Dopri8")  # the sweep engine's solvers on offer
+
+
+def sweep_solver_options(name: str, rtol: float, atol: float):
+    """`SolverOptions` for the diffrax solver `name` (one of `SWEEP_SOLVERS`)."""
+    import diffrax
+
+    from .solver import SolverOptions
+
+    if name not in SWEEP_SOLVERS:
+        raise CLIError(f"--solver must be one of {', '.join(SWEEP_SOLVERS)}, got {name!r}")
+    return SolverOptions(solver=getattr(diffrax, name)(), rtol=rtol, atol=atol)
+
+
 def cmd_sweep(args):
     from .sweep import steps_to_fall
 
@@ -194,12 +208,7 @@ def cmd_sweep(args):
     if args.state is not None:
         state, _ = _state(args, p, s)
     try:
-        import diffrax
-
-        from .solver import SolverOptions
-
-        opts = SolverOptions(solver=getattr(diffrax, args.solver)(), rtol=args.rtol,
-                             atol=args.atol)
+        opts = sweep_solver_options(args.solver, args.rtol, args.atol)
         ds, st = steps_to_fall(axes, p, s, t, start=args.start or "upright", state=state,
                                phi_d0=args.phi_d, n_steps=args.steps, out=args.out,
                                lanes=args.lanes, chunk_per_device=args.chunk,
@@ -438,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--chunk", type=int, default=None,
                     help="cells per device per chunk (resume granularity), default "
                          "4 x lanes")
-    sw.add_argument("--solver", choices=("Tsit5", "Dopri5", "Dopri8"), default="Tsit5",
+    sw.add_argument("--solver", choices=SWEEP_SOLVERS, default="Tsit5",
                     help="diffrax solver of the sweep engine, default Tsit5 (Dopri8: "
                          "about 2x faster at rtol 1e-9 but less accurate; README)")
     sw.add_argument("--rtol", type=float, default=1e-9,
