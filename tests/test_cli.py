@@ -120,6 +120,7 @@ def test_tune_cli_json(capsys):
     code, out, _ = run_cli(["tune", "--xd-des", "2.5", "--l0-des", "0.05", "--set",
                             "c=3800", "--set", "d_vpp=0.1", "--z0", z0,
                             "--iterations", "2", "--learning-rate", "0.02",
+                            "--gains", "c,b,K,phi0,d_vpp,delta", "--screen", "0",
                             # the terms of tests/test_tuning.py (one compilation)
                             "--objective",
                             "stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
@@ -132,7 +133,8 @@ def test_tune_cli_json(capsys):
                 "z_before", "z_after", "speed_before", "speed_after", "result"):
         assert key in d, key
     assert d["gains_before"]["c"] == 3800.0 and d["result"] == "converged"
-    assert set(d["gains_after"]) == {"c", "b", "K", "phi0", "d_vpp"}
+    assert set(d["gains_after"]) == {"c", "b", "K", "phi0", "d_vpp", "delta"}
+    assert "screen" not in d
     assert len(d["objective_history"]) == 1 + 2 - d["rejected_steps"]
     # the survival check is the simulation from the -7.5 % apex, before and after
     for when, vals, z in (("before", d["gains_before"], d["z_before"]),
@@ -146,3 +148,7 @@ def test_tune_cli_json(capsys):
     assert code == 2 and "cannot tune 'm_c'" in err
     code, _, err = run_cli(["tune", "--objective", "speedy", "--z0", z0], capsys)
     assert code == 2 and "unknown objective term 'speedy'" in err
+    code, _, err = run_cli(["tune", "--screen", "-1", "--z0", z0], capsys)
+    assert code == 2 and "--screen must be >= 0" in err
+    code, _, err = run_cli(["tune", "--gains", "xd_c_des", "--z0", z0], capsys)
+    assert code == 2 and "varies gains of" in err

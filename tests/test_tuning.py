@@ -26,7 +26,7 @@ from ultmodel_jax.cycles import find_limit_cycle
 P = u.Params(c=3800.0, d_vpp=0.1)
 S = u.Setpoints(2.5, 0.05)
 GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
-GAINS = ("c", "b", "K", "phi0", "d_vpp")
+GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta")
 # every term on (the compiled program depends only on which terms are on, not on the
 # weights, so every test here and the CLI test share one compilation)
 OB_ALL = tn.Objective.parse("stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
@@ -101,19 +101,21 @@ def test_objective_gradient_matches_finite_differences(cycle):
 
 
 def test_reparametrisation_keeps_ranges():
-    names = ("c", "phi0", "l0_des", "b_leg")
-    p, s = u.Params(b_leg=0.0), u.Setpoints(5.0, 0.087)
+    names = ("c", "phi0", "l0_des", "b_leg", "delta")
+    p, s = u.Params(b_leg=0.0, delta=0.3), u.Setpoints(5.0, 0.087)
     ref = tn._ref_values(names, p, s)
-    v0 = tn._values(jnp.zeros(4), names, ref, p)
+    v0 = tn._values(jnp.zeros(5), names, ref, p)
     assert float(v0["c"]) == pytest.approx(1900.0)
     assert float(v0["phi0"]) == pytest.approx(math.radians(70.0))
     assert float(v0["l0_des"]) == pytest.approx(0.087)
     assert float(v0["b_leg"]) == tn.ZERO_START["b_leg"]
+    assert float(v0["delta"]) == pytest.approx(0.3)
     for big in (-40.0, 40.0):
-        v = tn._values(jnp.full(4, big), names, ref, p)
+        v = tn._values(jnp.full(5, big), names, ref, p)
         assert float(v["c"]) >= 0 and float(v["b_leg"]) >= 0
         assert 0 <= float(v["phi0"]) <= math.pi / 2
         assert 0 <= float(v["l0_des"]) <= 1.0
+        assert -math.pi / 2 <= float(v["delta"]) <= math.pi / 2
 
 
 def test_rejected_steps_keep_the_last_cycle(cycle):
@@ -134,8 +136,13 @@ def test_rejected_steps_keep_the_last_cycle(cycle):
 
 
 def test_tuning_lowers_the_radius(cycle):
+    # With delta among the gains, at learning rate 0.02 the first three trial steps are
+    # rejected and the accepted fourth lowers max|lambda| (0.770 -> 0.721) but raises
+    # the objective (1.039 -> 1.065: Adam's first steps move every variable by about
+    # the step size, which is no descent direction here). At 0.01 the second accepted
+    # step brings it to 1.010 (measured).
     res = tn.tune_gains(P, S, z0=cycle.z, gains=GAINS, iterations=4,
-                        learning_rate=0.02, objective=OB)
+                        learning_rate=0.01, objective=OB)
     acc = [h for h in res.history if h.accepted]
     assert acc and res.cycle_after.result.label == "converged"
     assert res.objective_history[-1] < res.objective_history[0]

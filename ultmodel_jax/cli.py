@@ -15,7 +15,15 @@ import sys
 import numpy as np
 
 from . import __version__
-from .params import ALL_NAMES, Params, Setpoints, Thresholds, as_dict, validate, with_values
+from .params import (
+    ALL_NAMES,
+    Params,
+    Setpoints,
+    Thresholds,
+    as_dict,
+    validate,
+    with_values,
+)
 from .results import Result
 from .starts import START_NAMES, start_state
 
@@ -306,6 +314,25 @@ def cmd_tune(args):
 
     p, s, t = _model(args)
     gains = tuple(g.strip() for g in args.gains.split(",") if g.strip())
+    if args.screen < 0:
+        raise CLIError(f"--screen must be >= 0 gain sets, got {args.screen}")
+    if args.screen and args.section != "apex":
+        raise CLIError("--screen runs on the apex section; use --section apex or "
+                       "--screen 0")
+    if args.screen_candidates < 1:
+        raise CLIError(f"--screen-candidates must be >= 1, got {args.screen_candidates}")
+    if args.screen:
+        from .screen import DEFAULT_BOX
+        from .tuning import TUNABLE
+
+        bad = [g for g in gains if g not in TUNABLE]
+        if bad:
+            raise CLIError(f"cannot tune {bad[0]!r}; allowed: {', '.join(TUNABLE)} (the "
+                           f"body parameters stay fixed)")
+        if not any(g in DEFAULT_BOX for g in gains):
+            raise CLIError(f"--screen varies gains of {', '.join(DEFAULT_BOX)}; --gains "
+                           f"names none of them (or give --screen 0)")
+    screen = None
     try:
         objective = Objective.parse(args.objective, perturbation=args.perturbation)
         if args.z0 is not None:
@@ -327,14 +354,46 @@ def cmd_tune(args):
                       f"{st.objective:9.4f}  max|lambda| {st.spectral_radius:7.4f}  "
                       f"speed {st.speed:6.3f}", flush=True)
 
-        res = tune_gains(p, s, t, z0=z0, gains=gains, objective=objective,
-                         section=args.section, iterations=args.iterations,
-                         max_iterations=args.max_iterations,
-                         learning_rate=args.learning_rate,
-                         target_radius=args.target_radius, progress=progress)
+        if args.screen:
+            import jax.numpy as jnp
+
+            from .cycles import find_limit_cycle
+            from .return_maps import return_map
+            from .solver import SolverOptions
+            from .tuning import mean_speed
+
+            c0 = find_limit_cycle(p, s, t, z0=z0)
+            if c0.result.label != "converged":
+                raise CLIError(f"no cycle at the given gains from z0 ({c0.result.label})")
+            r0 = return_map("apex")(jnp.asarray(c0.z), p, s, t, SolverOptions())
+            v0 = float(mean_speed("apex", jnp.asarray(c0.z), r0, p, s))
+            from .screen import screen_and_tune
+
+            if not args.json:
+                print(f"screening {args.screen} gain sets (4 upright starts each, 100 "
+                      f"steps), then tuning from the best cycles ...", flush=True)
+            res, screen = screen_and_tune(
+                p, s, t, gains=gains, objective=objective, before=(c0, v0),
+                n_samples=args.screen, seed=args.seed,
+                candidates=args.screen_candidates, check_steps=args.check_steps,
+                perturbation=args.perturbation, progress=not args.json,
+                iterations=args.iterations, max_iterations=args.max_iterations,
+                learning_rate=args.learning_rate, target_radius=args.target_radius)
+            if res is None:
+                raise CLIError(f"the screen of {args.screen} gain sets found no cycle to "
+                               f"tune from ({screen['survivors']} survivors); try a larger "
+                               f"--screen or another --seed")
+        else:
+            res = tune_gains(p, s, t, z0=z0, gains=gains, objective=objective,
+                             section=args.section, iterations=args.iterations,
+                             max_iterations=args.max_iterations,
+                             learning_rate=args.learning_rate,
+                             target_radius=args.target_radius, progress=progress)
     except ValueError as e:
         raise CLIError(str(e)) from None
     out = res.as_json()
+    if screen is not None:
+        out["screen"] = screen
     if args.check_steps > 0 and args.section == "apex":
         out["check"] = {
             "perturbation": args.perturbation, "n_steps": args.check_steps,
@@ -345,6 +404,11 @@ def cmd_tune(args):
     if args.json:
         print(json.dumps(out))
     else:
+        if screen is not None:
+            st = screen["start"]
+            print(f"screen: {screen['survivors']} of {screen['n_samples']} gain sets "
+                  f"survived, {screen['cycles']} cycles; tuned from set {st['index']} "
+                  f"(max|lambda| {st['spectral_radius']:.4f}, speed {st['speed']:.3f})")
         print(f"tuned {', '.join(gains)} on the {args.section} section: "
               f"{out['stop_reason']} after {out['iterations']} steps "
               f"({out['rejected_steps']} rejected), {out['seconds']:.0f} s")
@@ -485,9 +549,18 @@ def build_parser() -> argparse.ArgumentParser:
     _common(tp)
     tp.add_argument("--section", choices=("apex", "touchdown", "liftoff"),
                     default="apex")
-    tp.add_argument("--gains", default="c,b,K,phi0,d_vpp",
-                    help="comma-separated names to tune (gains c,b,K,phi0,d_vpp,b_leg "
-                         "and set-points xd_c_des,l0_des), default c,b,K,phi0,d_vpp")
+    tp.add_argument("--gains", default="c,b,K,phi0,d_vpp,delta,b_leg",
+                    help="comma-separated names to tune (gains c,b,K,phi0,d_vpp,delta,"
+                         "b_leg and set-points xd_c_des,l0_des), default "
+                         "c,b,K,phi0,d_vpp,delta,b_leg")
+    tp.add_argument("--screen", type=int, default=12000,
+                    help="first screen this many gain sets of the default box "
+                         "(ultmodel_jax.screen.DEFAULT_BOX) on the sweep engine and tune "
+                         "from the best cycles the survivors have (0: tune from the "
+                         "given gains' cycle only); default 12000")
+    tp.add_argument("--screen-candidates", type=int, default=5,
+                    help="tune from at most this many screened cycles, best first, "
+                         "until one converges and survives the check (default 5)")
     tp.add_argument("--objective", default="stability,speed=10,margin=0.1",
                     help="weighted terms stability, speed, robustness, margin, fold, e.g. "
                          "'stability,speed=10' (default stability,speed=10,margin=0.1)")

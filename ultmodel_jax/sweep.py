@@ -262,13 +262,13 @@ class _Runner:
     `shard_map` over the devices would be the one-program way, but optimistix's root
     finder does not trace under it in this JAX version.)"""
 
-    def __init__(self, spec: SweepSpec, lanes: int, chunk_per_device: int, devices=None):
+    def __init__(self, n_steps: int, opts: SolverOptions, lanes: int,
+                 chunk_per_device: int, devices=None):
         self.devices = list(jax.local_devices() if devices is None else devices)
         self.nd = len(self.devices)
         self.lanes = lanes
         self.per_dev = chunk_per_device
         self.chunk = chunk_per_device * self.nd
-        n_steps, opts = spec.n_steps, spec.opts
 
         def per_device(cells):
             out, st = run_pool(cells, n_steps, lanes, opts)
@@ -278,7 +278,8 @@ class _Runner:
         self.fn = jax.jit(per_device)
         self.compiled = {}
 
-    def run(self, spec: SweepSpec, flat_idx: np.ndarray, stats: SweepStats):
+    def run(self, build, flat_idx: np.ndarray, stats: SweepStats):
+        """Results of the cells `build(indices)` (a `Cells`) for `flat_idx`."""
         n = len(flat_idx)
         pad = np.full(self.chunk, -1, np.int64)
         pad[:n] = flat_idx
@@ -286,7 +287,7 @@ class _Runner:
         placed = []
         for dev, share in zip(self.devices, shares, strict=True):
             real = share >= 0
-            cells = make_cells(spec, np.where(real, share, 0))
+            cells = build(np.where(real, share, 0))
             cells = dataclasses.replace(cells, real=jnp.asarray(real))
             placed.append(jax.device_put(cells, dev))
         if not self.compiled:
@@ -364,7 +365,7 @@ def steps_to_fall(
     # program differently (last-bit differences); from 2 lanes on a cell's result is
     # bitwise the same in any batch.
     lanes = max(2, min(lanes, per_dev))
-    runner = _Runner(spec, lanes, per_dev, devices)
+    runner = _Runner(spec.n_steps, spec.opts, lanes, per_dev, devices)
     n_chunks = -(-spec.n_cells // runner.chunk)
     pid, nproc = jax.process_index(), jax.process_count()
     stats = SweepStats(devices=runner.nd, processes=nproc)
@@ -414,7 +415,7 @@ def steps_to_fall(
                 res = {k: z[k] for k in results}
             stats.chunks_resumed += c in mine
         elif c in mine:
-            res = runner.run(spec, idx, stats)
+            res = runner.run(lambda i: make_cells(spec, i), idx, stats)
             stats.chunks_run += 1
             if path is not None:
                 _save_npz(path, **res)

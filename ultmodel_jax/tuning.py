@@ -18,10 +18,12 @@ optax. Every iteration
 
 Reparametrisation (optimisation variable `u`, one per tuned name, `u = 0` at the start):
 
-- positive gains `c, b, K, d_vpp, b_leg, J`-like values and `xd_c_des`:
+- positive gains `c, b, K, d_vpp, b_leg` and `xd_c_des`:
   `v = v_ref * exp(u)` (log scale: steps are relative changes; `v_ref` is the starting
   value, or `ZERO_START` where the start is 0, e.g. `b_leg` starts at 1 N s/m);
 - `phi0` in `(0, pi/2)` rad: `v = (pi/2) * sigmoid(u + logit(2 phi0_start / pi))`;
+- `delta` (the VPP's offset angle from the trunk axis) in `(-pi/2, pi/2)` rad:
+  `v = pi * (sigmoid(u + logit(delta_start / pi + 1/2)) - 1/2)`;
 - `l0_des` in `(0, l0)`: `v = l0 * sigmoid(u + logit(l0_des_start / l0))`.
 
 Objective terms (weights in `Objective`; a weight of 0 drops the term):
@@ -72,10 +74,11 @@ from .results import Result
 from .return_maps import SECTIONS, apex_to_state, from_section, return_map
 from .solver import SolverOptions
 
-#: the controller gains of the paper (spec section 4) plus the optional leg damper
-GAIN_NAMES = ("c", "b", "K", "phi0", "d_vpp", "b_leg")
+#: the controller gains of the paper (spec section 4), the VPP offset angle `delta`
+#: (Table I, 0 there) and the optional leg damper
+GAIN_NAMES = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
 TUNABLE = GAIN_NAMES + SETPOINT_NAMES
-_LOGISTIC = ("phi0", "l0_des")
+_LOGISTIC = ("phi0", "delta", "l0_des")
 #: where a log-scaled value starts at 0 (the log needs > 0), tuning starts it here
 #: (b_leg: 0.2 % of the leg's critical damping 2 sqrt(k m_f) = 534 N s/m, so the
 #: cycle barely moves; the log scale lets it grow by the step size per step)
@@ -149,6 +152,8 @@ def _ref_values(names, params, setpoints):
         v = float(getattr(params if n in PARAM_NAMES else setpoints, n))
         if n == "phi0":
             ref.append(_logit(v / (math.pi / 2)))
+        elif n == "delta":
+            ref.append(_logit(v / math.pi + 0.5))
         elif n == "l0_des":
             ref.append(_logit(v / float(params.l0)))
         else:
@@ -161,6 +166,8 @@ def _values(u, names, ref, params):
     for i, n in enumerate(names):
         if n == "phi0":
             out[n] = (math.pi / 2) * jax.nn.sigmoid(u[i] + ref[i])
+        elif n == "delta":
+            out[n] = math.pi * (jax.nn.sigmoid(u[i] + ref[i]) - 0.5)
         elif n == "l0_des":
             out[n] = params.l0 * jax.nn.sigmoid(u[i] + ref[i])
         else:
@@ -426,6 +433,7 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
             raise ValueError(f"cannot tune {n!r}; allowed: {', '.join(TUNABLE)} (the "
                              f"body parameters stay fixed)")
     for n, (lo, hi, what) in (("phi0", (0.0, math.pi / 2, "(0, pi/2) rad")),
+                              ("delta", (-math.pi / 2, math.pi / 2, "(-pi/2, pi/2) rad")),
                               ("l0_des", (0.0, float(params.l0), "(0, l0) m"))):
         v = float(getattr(params if n in PARAM_NAMES else setpoints, n))
         if n in names and not lo < v < hi:

@@ -1,0 +1,107 @@
+"""The derivative-free gain screen (`ultmodel_jax.screen`).
+
+References: `simulate` (diffrax, one cell at a time) for every screened cell's steps
+and result code; Newton's residual `|P(z) - z|` and the multipliers for the cycles of
+the survivors; the Latin-hypercube property of the samples."""
+
+import math
+
+import numpy as np
+import pytest
+
+import ultmodel_jax as u
+from ultmodel_jax import screen as sc
+from ultmodel_jax.return_maps import return_map
+from ultmodel_jax.solver import SolverOptions
+from ultmodel_jax.starts import upright_start
+from ultmodel_jax.tuning import perturbed_survival
+
+S = u.Setpoints(5.0, 0.087)
+# a stable gait at the paper's operating point (5.0, 0.087), found by `ultmodel tune`
+# (screen, then gradient tuning; README "Gain tuning"): max|lambda| 0.815, 5.09 m/s
+TUNED = {"c": 1776.118, "b": 104.6454, "K": 0.171497, "phi0": 1.301825,
+         "d_vpp": 0.16170, "delta": 0.554725, "b_leg": 640.6224}
+
+
+def test_samples_are_a_latin_hypercube():
+    box = {"c": (300.0, 20000.0, "log"), "delta": (0.0, 1.0, "linear")}
+    n = 50
+    v = sc.sample_box(box, n, seed=3)
+    q_c = (np.log(v["c"]) - np.log(300.0)) / (np.log(20000.0) - np.log(300.0))
+    for q in (q_c, v["delta"]):
+        assert np.all((q >= 0) & (q < 1))
+        assert sorted(np.floor(q * n).astype(int)) == list(range(n))  # one per stratum
+    again = sc.sample_box(box, n, seed=3)
+    assert all(np.array_equal(v[k], again[k]) for k in box)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(box={"m_c": (70.0, 90.0, "linear")}), "cannot screen 'm_c'"),
+    (dict(box={"c": (2000.0, 1000.0, "log")}), "low < high"),
+    (dict(box={"K": (0.0, 0.5, "log")}), "log scale needs low > 0"),
+    (dict(box={"K": (0.0, 0.5, "cubic")}), "scale must be one of"),
+    (dict(box={"phi0": (1.0, 4.0, "linear")}), "'phi0' must be in"),
+    (dict(box={"c": (1.0, 2.0)}), "must be \\(low, high, scale\\)"),
+    (dict(n_samples=0), "n_samples must be"),
+    (dict(start_speeds=(1.0, -0.5)), "start_speeds must be"),
+    (dict(names=("xd_c_des",)), "no default range"),
+])
+def test_bad_screen_input(kw, match):
+    with pytest.raises(ValueError, match=match):
+        sc.screen_gains(u.Params(), S, **kw)
+
+
+def test_screen_cells_equal_simulate_and_survivors_have_cycles():
+    # a small box around the tuned gains: its gain sets hop on at 5 m/s
+    box = {n: (v * 0.98, v * 1.02, "linear") for n, v in TUNED.items()}
+    speeds = (0.85, 1.0)
+    res = sc.screen_gains(u.Params(), S, box=box, n_samples=3, start_speeds=speeds,
+                          n_steps=20, seed=1)
+    assert res.steps.shape == (3, 2) and res.start_speeds == (0.85 * 5.0, 5.0)
+    for i in range(3):
+        p = u.Params(**res.gains(i))
+        for k, f in enumerate(speeds):
+            x0 = upright_start(p, u.Setpoints(f * 5.0, 0.087))
+            sim = u.simulate(x0, p, S, n_steps=20)
+            assert int(res.steps[i, k]) == int(sim.steps_completed), (i, k)
+            assert int(res.result[i, k]) == int(sim.result), (i, k)
+    surv = res.survivors()
+    assert len(surv) >= 1  # the tuned gait's neighbours catch an upright start
+    cands = sc.screen_cycles(res, u.Params(), S)
+    assert len(cands) >= 1
+    for c in cands:
+        assert c.index in surv
+        p = u.Params(**c.gains)
+        r = return_map("apex")(np.asarray(c.cycle.z), p, S, u.Thresholds(),
+                               SolverOptions())
+        assert np.max(np.abs(np.asarray(r.z) - c.cycle.z)) <= 1e-9
+        assert c.cycle.spectral_radius < 1.0
+        assert math.isfinite(c.speed) and 4.0 < c.speed < 6.0
+
+
+def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
+    from test_tuning import GAINS, OB_ALL  # the tuning tests' program (one compile)
+
+    box = {n: (v * 0.99, v * 1.01, "linear") for n, v in TUNED.items() if n in GAINS}
+    p = u.Params(b_leg=TUNED["b_leg"])
+    kw = dict(gains=GAINS, objective=OB_ALL, box=box, n_samples=2, candidates=1,
+              check_steps=5, perturbation=0.075, max_iterations=3)
+    res, summary = sc.screen_and_tune(p, S, **kw)
+    assert summary["survivors"] >= 1 and summary["cycles"] >= 1
+    assert len(summary["tried"]) == 1
+    assert res is not None and summary["start"]["index"] == summary["tried"][0]["index"]
+    start = summary["start"]
+    # the tuning started at the screened gain set and its cycle
+    assert res.values_before == pytest.approx({n: start["gains"][n] for n in GAINS})
+    np.testing.assert_allclose(res.cycle_before.z, start["z"], atol=1e-9)
+    # its check is the simulation from the tuned apex lowered by 7.5 %
+    sim = perturbed_survival(res.cycle_after.z, res.params, S, fraction=0.075,
+                                      n_steps=5)
+    assert summary["tried"][0]["check"] == {"steps": int(sim.steps_completed),
+                                            "result": u.Result(int(sim.result)).label}
+    assert summary["passed"] == (res.converged and int(sim.steps_completed) == 5)
+    # with before=(cycle, speed), "before" is the given model's gains and that cycle
+    res2, _ = sc.screen_and_tune(p, S, before=(res.cycle_after, 1.23), **kw)
+    assert res2.values_before == pytest.approx({n: float(getattr(p, n)) for n in GAINS})
+    assert res2.cycle_before is res.cycle_after and res2.speed_before == 1.23
+    np.testing.assert_allclose(res2.cycle_after.z, res.cycle_after.z, atol=1e-12)
