@@ -15,15 +15,7 @@ import sys
 import numpy as np
 
 from . import __version__
-from .params import (
-    ALL_NAMES,
-    Params,
-    Setpoints,
-    Thresholds,
-    as_dict,
-    validate,
-    with_values,
-)
+from .params import ALL_NAMES, Params, Setpoints, Thresholds, as_dict, validate, with_values
 from .results import Result
 from .starts import START_NAMES, start_state
 
