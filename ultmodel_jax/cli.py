@@ -351,6 +351,7 @@ def cmd_tune(args):
 
             from .cycles import find_limit_cycle
             from .return_maps import return_map
+            from .screen import screen_and_tune
             from .solver import SolverOptions
             from .tuning import mean_speed
 
@@ -359,8 +360,6 @@ def cmd_tune(args):
                 raise CLIError(f"no cycle at the given gains from z0 ({c0.result.label})")
             r0 = return_map("apex")(jnp.asarray(c0.z), p, s, t, SolverOptions())
             v0 = float(mean_speed("apex", jnp.asarray(c0.z), r0, p, s))
-            from .screen import screen_and_tune
-
             if not args.json:
                 print(f"screening {args.screen} gain sets (4 upright starts each, 100 "
                       f"steps), then tuning from the best cycles ...", flush=True)
@@ -369,8 +368,9 @@ def cmd_tune(args):
                 n_samples=args.screen, seed=args.seed,
                 candidates=args.screen_candidates, check_steps=args.check_steps,
                 perturbation=args.perturbation, progress=not args.json,
-                iterations=args.iterations, max_iterations=args.max_iterations,
-                learning_rate=args.learning_rate, target_radius=args.target_radius)
+                tune_progress=progress, iterations=args.iterations,
+                max_iterations=args.max_iterations, learning_rate=args.learning_rate,
+                target_radius=args.target_radius)
             if res is None:
                 raise CLIError(f"the screen of {args.screen} gain sets found no cycle to "
                                f"tune from ({screen['survivors']} survivors); try a larger "

@@ -268,7 +268,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                     n_samples: int = 12000, box: dict | None = None, seed: int = 0,
                     candidates: int = 5, check_steps: int = 100,
                     perturbation: float = 0.075, target_radius: float = 0.9,
-                    progress: bool = False, **tune_kw):
+                    progress: bool = False, tune_progress=None, **tune_kw):
     """Screen the gains (`screen_gains` over `box`, default `DEFAULT_BOX` for the
     screenable names in `gains`), find the survivors' cycles (`screen_cycles`), rank
     them (stable first, then the smallest speed error), and tune `gains` by gradient
@@ -280,7 +280,9 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     the best tried (converged first, then the smallest spectral radius); None when no
     survivor had a cycle. `before=(LimitCycle, speed)`, the cycle of `params` itself,
     becomes the result's "before" (default: the screened start's). `summary` (JSON-able)
-    holds the screen's counts, the candidates, every tuning tried and its check."""
+    holds the screen's counts, the candidates, every tuning tried and its check.
+    `progress`: a tqdm bar for the screen and a line per tried candidate;
+    `tune_progress(TuneStep)`: called after every tuning step."""
     from .tuning import tune_gains
 
     thresholds = Thresholds() if thresholds is None else thresholds
@@ -306,9 +308,12 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     best = None
     for c in cands[:candidates]:
         pc = dataclasses.replace(params, **{n: jnp.asarray(v) for n, v in c.gains.items()})
+        if progress:
+            print(f"tuning from screened gain set {c.index}: max|lambda| "
+                  f"{c.cycle.spectral_radius:.4f}, speed {c.speed:.3f}", flush=True)
         res = tune_gains(pc, setpoints, thresholds, z0=c.cycle.z, gains=gains,
                          objective=objective, section="apex",
-                         target_radius=target_radius, **tune_kw)
+                         target_radius=target_radius, progress=tune_progress, **tune_kw)
         check = None
         if check_steps > 0:
             from .tuning import perturbed_survival
