@@ -1,4 +1,7 @@
-"""The notebooks run top to bottom (small settings: ULTMODEL_NOTEBOOK_QUICK=1)."""
+"""The notebooks run top to bottom (small settings: ULTMODEL_NOTEBOOK_QUICK=1).
+
+The gain-tuning notebook, the longest, runs from `test_notebook_gain_tuning.py`, a
+file of its own, so that pytest-xdist (`--dist loadfile`) can run it beside these."""
 
 import os
 import pathlib
@@ -10,8 +13,10 @@ from nbclient import NotebookClient
 NB = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in NB.glob("*.ipynb")))
-def test_notebook_executes(name, tmp_path, monkeypatch):
+OWN_FILE = ("gain_tuning.ipynb",)
+
+
+def execute(name, tmp_path, monkeypatch):
     monkeypatch.setenv("ULTMODEL_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(NB / name, as_version=4)
@@ -21,3 +26,9 @@ def test_notebook_executes(name, tmp_path, monkeypatch):
               if o.get("output_type") == "error"]
     assert not errors
     assert os.path.exists(NB / name)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in NB.glob("*.ipynb")
+                                        if p.name not in OWN_FILE))
+def test_notebook_executes(name, tmp_path, monkeypatch):
+    execute(name, tmp_path, monkeypatch)
