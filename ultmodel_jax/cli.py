@@ -292,17 +292,10 @@ def cmd_fixed_point(args):
     return 0
 
 
-def _survival(z, p, s, t, steps, fraction):
-    from .results import Result
-    from .tuning import perturbed_survival
-
-    sim = perturbed_survival(z, p, s, t, fraction=fraction, n_steps=steps)
-    return {"steps": int(sim.steps_completed), "result": Result(int(sim.result)).label}
-
-
 def cmd_tune(args):
     from .cycles import find_cycles
-    from .tuning import Objective, tune_gains
+    from .screen import DEFAULT_BOX
+    from .tuning import Objective, check_gain_names, survival_check, tune_gains
 
     p, s, t = _model(args)
     gains = tuple(g.strip() for g in args.gains.split(",") if g.strip())
@@ -313,19 +306,12 @@ def cmd_tune(args):
                        "--screen 0")
     if args.screen_candidates < 1:
         raise CLIError(f"--screen-candidates must be >= 1, got {args.screen_candidates}")
-    if args.screen:
-        from .screen import DEFAULT_BOX
-        from .tuning import TUNABLE
-
-        bad = [g for g in gains if g not in TUNABLE]
-        if bad:
-            raise CLIError(f"cannot tune {bad[0]!r}; allowed: {', '.join(TUNABLE)} (the "
-                           f"body parameters stay fixed)")
-        if not any(g in DEFAULT_BOX for g in gains):
-            raise CLIError(f"--screen varies gains of {', '.join(DEFAULT_BOX)}; --gains "
-                           f"names none of them (or give --screen 0)")
     screen = None
     try:
+        gains = check_gain_names(gains)  # before the screen runs, not after it
+        if args.screen and not any(g in DEFAULT_BOX for g in gains):
+            raise CLIError(f"--screen varies gains of {', '.join(DEFAULT_BOX)}; --gains "
+                           f"names none of them (or give --screen 0)")
         objective = Objective.parse(args.objective, perturbation=args.perturbation)
         if args.z0 is not None:
             z0 = _z0(args)
@@ -347,19 +333,14 @@ def cmd_tune(args):
                       f"speed {st.speed:6.3f}", flush=True)
 
         if args.screen:
-            import jax.numpy as jnp
-
             from .cycles import find_limit_cycle
-            from .return_maps import return_map
             from .screen import screen_and_tune
-            from .solver import SolverOptions
-            from .tuning import mean_speed
+            from .tuning import cycle_speed
 
             c0 = find_limit_cycle(p, s, t, z0=z0)
             if c0.result.label != "converged":
                 raise CLIError(f"no cycle at the given gains from z0 ({c0.result.label})")
-            r0 = return_map("apex")(jnp.asarray(c0.z), p, s, t, SolverOptions())
-            v0 = float(mean_speed("apex", jnp.asarray(c0.z), r0, p, s))
+            v0 = cycle_speed(c0.z, p, s, t)
             if not args.json:
                 print(f"screening {args.screen} gain sets (4 upright starts each, 100 "
                       f"steps), then tuning from the best cycles ...", flush=True)
@@ -389,10 +370,10 @@ def cmd_tune(args):
     if args.check_steps > 0 and args.section == "apex":
         out["check"] = {
             "perturbation": args.perturbation, "n_steps": args.check_steps,
-            "before": _survival(res.cycle_before.z, p, s, t, args.check_steps,
-                                args.perturbation),
-            "after": _survival(res.cycle_after.z, res.params, res.setpoints, t,
-                               args.check_steps, args.perturbation)}
+            "before": survival_check(res.cycle_before.z, p, s, t,
+                                     fraction=args.perturbation, n_steps=args.check_steps),
+            "after": survival_check(res.cycle_after.z, res.params, res.setpoints, t,
+                                    fraction=args.perturbation, n_steps=args.check_steps)}
     if args.json:
         print(json.dumps(out))
     else:

@@ -38,7 +38,7 @@ from .params import (
     validate,
 )
 from .results import Result
-from .return_maps import return_map, to_section
+from .return_maps import to_section
 from .simulation import default_phi_d
 from .solver import SolverOptions
 from .starts import upright_state
@@ -64,6 +64,7 @@ class Screen:
     """What `screen_gains` found: per gain set (rows) and start (columns)."""
 
     names: tuple
+    box: dict  # name -> (low, high, scale), as checked by `check_box`
     values: dict  # name -> (n_samples,) array
     start_speeds: tuple  # m/s, one per start
     steps: np.ndarray  # (n_samples, n_starts) steps completed
@@ -225,7 +226,7 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
     if bar is not None:
         bar.close()
     shape = (int(n_samples), n_starts)
-    return Screen(names=tuple(box), values=values, start_speeds=tuple(fr * xd),
+    return Screen(names=tuple(box), box=box, values=values, start_speeds=tuple(fr * xd),
                   steps=steps.reshape(shape), result=result.reshape(shape),
                   apex_x=apex_x.reshape(shape + (10,)), apex_phi_d=apex_phi.reshape(shape),
                   n_steps=int(n_steps), seconds=stats.jit_s + stats.run_s,
@@ -238,7 +239,7 @@ def screen_cycles(screen: Screen, params: Params | None = None,
     """Newton (apex section) from the last apex state of each survivor (at most
     `max_survivors`, those of the slowest start first: a survivor may have several);
     the converged cycles as `Candidate`s, sorted by spectral radius."""
-    from .tuning import mean_speed
+    from .tuning import cycle_speed
 
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
@@ -256,9 +257,7 @@ def screen_cycles(screen: Screen, params: Params | None = None,
         cyc = find_limit_cycle(p, setpoints, thresholds, z0=z0, opts=opts)
         if cyc.result != CycleResult.CONVERGED:
             continue
-        z = jnp.asarray(cyc.z)
-        r = return_map("apex")(z, p, setpoints, thresholds, opts)
-        speed = float(mean_speed("apex", z, r, p, setpoints))
+        speed = cycle_speed(cyc.z, p, setpoints, thresholds, opts)
         out.append(Candidate(index=int(i), gains=gains, cycle=cyc, speed=speed))
     return sorted(out, key=lambda c: c.cycle.spectral_radius)
 
@@ -283,7 +282,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     holds the screen's counts, the candidates, every tuning tried and its check.
     `progress`: a tqdm bar for the screen and a line per tried candidate;
     `tune_progress(TuneStep)`: called after every tuning step."""
-    from .tuning import tune_gains
+    from .tuning import survival_check, tune_gains
 
     thresholds = Thresholds() if thresholds is None else thresholds
     names = [g for g in gains if g in (DEFAULT_BOX if box is None else box)]
@@ -301,7 +300,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     cands.sort(key=lambda c: max(c.cycle.spectral_radius, target_radius)
                + abs(c.speed / xd - 1))
     summary = {"n_samples": int(n_samples), "names": names, "seed": seed,
-               "box": {n: list(v) for n, v in check_box(box).items()},
+               "box": {n: list(v) for n, v in sc.box.items()},
                "start_speeds": list(sc.start_speeds), "seconds": sc.seconds,
                "survivors": len(sc.survivors()), "cycles": len(cands),
                "candidates": [c.as_json() for c in cands[:candidates]], "tried": []}
@@ -316,13 +315,8 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                          target_radius=target_radius, progress=tune_progress, **tune_kw)
         check = None
         if check_steps > 0:
-            from .tuning import perturbed_survival
-
-            sim = perturbed_survival(res.cycle_after.z, res.params, res.setpoints,
-                                     thresholds, fraction=perturbation,
-                                     n_steps=check_steps)
-            check = {"steps": int(sim.steps_completed),
-                     "result": Result(int(sim.result)).label}
+            check = survival_check(res.cycle_after.z, res.params, res.setpoints,
+                                   thresholds, fraction=perturbation, n_steps=check_steps)
         ok = res.converged and (check is None or check["steps"] == check_steps)
         summary["tried"].append({"index": c.index, "converged": res.converged,
                                  "stop_reason": res.reason,

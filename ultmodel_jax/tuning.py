@@ -203,6 +203,16 @@ def mean_speed(section, z, r, params, setpoints):
     return (r.x[0] - x0[0]) / r.period
 
 
+def cycle_speed(z, params, setpoints, thresholds=None, opts=None, section="apex"):
+    """The mean forward speed (m/s) of the cycle through the section point `z`: one
+    return of the map, then `mean_speed`."""
+    thresholds = Thresholds() if thresholds is None else thresholds
+    opts = SolverOptions() if opts is None else opts
+    z = jnp.asarray(z, jnp.float64)
+    r = return_map(section)(z, params, setpoints, thresholds, opts)
+    return float(mean_speed(section, z, r, params, setpoints))
+
+
 def perturb_apex(z, fraction):
     """The apex point with the trunk height `y_c` lowered by `fraction`."""
     return z.at[0].multiply(1.0 - fraction)
@@ -396,6 +406,21 @@ def _float_values(names, ref, params, u):
     return {n: float(vals[n]) for n in names}
 
 
+def check_gain_names(gains) -> tuple:
+    """`gains` as a tuple of tunable names; raises `ValueError` naming the first bad
+    one (unknown or a body parameter, listed twice, or none at all)."""
+    names = tuple(gains)
+    if not names:
+        raise ValueError(f"gains must name at least one of {', '.join(TUNABLE)}")
+    for n in names:
+        if n not in TUNABLE:
+            raise ValueError(f"cannot tune {n!r}; allowed: {', '.join(TUNABLE)} (the "
+                             f"body parameters stay fixed)")
+    if len(set(names)) != len(names):
+        raise ValueError(f"gains lists a name twice: {', '.join(names)}")
+    return names
+
+
 def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
                thresholds: Thresholds | None = None, *, z0, gains=("c", "b", "K",
                "phi0", "d_vpp"), objective: Objective | None = None,
@@ -425,21 +450,13 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     validate(params, setpoints, thresholds)
     if section not in SECTIONS:
         raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
-    names = tuple(gains)
-    if not names:
-        raise ValueError(f"gains must name at least one of {', '.join(TUNABLE)}")
-    for n in names:
-        if n not in TUNABLE:
-            raise ValueError(f"cannot tune {n!r}; allowed: {', '.join(TUNABLE)} (the "
-                             f"body parameters stay fixed)")
+    names = check_gain_names(gains)
     for n, (lo, hi, what) in (("phi0", (0.0, math.pi / 2, "(0, pi/2) rad")),
                               ("delta", (-math.pi / 2, math.pi / 2, "(-pi/2, pi/2) rad")),
                               ("l0_des", (0.0, float(params.l0), "(0, l0) m"))):
         v = float(getattr(params if n in PARAM_NAMES else setpoints, n))
         if n in names and not lo < v < hi:
             raise ValueError(f"tuning {n} needs a start value in {what}, got {v!r}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"gains lists a name twice: {', '.join(names)}")
     if objective.robustness > 0 and section != "apex":
         raise ValueError("the robustness term perturbs the apex height; use "
                          "section='apex' with it")
@@ -591,6 +608,16 @@ def perturbed_survival(z_apex, params: Params, setpoints: Setpoints,
                     thresholds=thresholds, opts=opts)
 
 
+def survival_check(z_apex, params: Params, setpoints: Setpoints,
+                   thresholds: Thresholds | None = None, *, fraction: float = 0.075,
+                   n_steps: int = 100, opts: SolverOptions | None = None) -> dict:
+    """`perturbed_survival` as JSON: `{"steps": steps completed, "result": label}`."""
+    sim = perturbed_survival(z_apex, params, setpoints, thresholds, fraction=fraction,
+                             n_steps=n_steps, opts=opts)
+    return {"steps": int(sim.steps_completed), "result": Result(int(sim.result)).label}
+
+
 __all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneResult",
-           "TuneStep", "evaluate", "gelfand_radius", "make_problem", "mean_speed",
-           "perturb_apex", "perturbed_start", "perturbed_survival", "tune_gains"]
+           "TuneStep", "check_gain_names", "cycle_speed", "evaluate", "gelfand_radius",
+           "make_problem", "mean_speed", "perturb_apex", "perturbed_start",
+           "perturbed_survival", "survival_check", "tune_gains"]
