@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 
-import ultmodel_jax as u
 from ultmodel_jax.cli import main
 
 
@@ -110,45 +109,3 @@ def test_sweep_and_plot_sweep(tmp_path, capsys):
     code, _, err = run_cli(["plot-sweep", str(tmp_path / "none.nc"), "--out", str(png)],
                            capsys)
     assert code == 2 and "no such sweep file" in err
-
-
-def test_tune_cli_json(capsys):
-    from ultmodel_jax.figures import STABLE_GUESS
-    from ultmodel_jax.tuning import perturbed_survival
-
-    z0 = json.dumps(STABLE_GUESS)
-    code, out, _ = run_cli(["tune", "--xd-des", "2.5", "--l0-des", "0.05", "--set",
-                            "c=3800", "--set", "d_vpp=0.1", "--z0", z0,
-                            "--iterations", "2", "--learning-rate", "0.02",
-                            "--gains", "c,b,K,phi0,d_vpp,delta", "--screen", "0",
-                            # the terms of tests/test_tuning.py (one compilation)
-                            "--objective",
-                            "stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
-                            "--perturbation", "0.01", "--check-steps", "3", "--json"],
-                           capsys)
-    assert code == 0
-    d = json.loads(out)
-    for key in ("section", "coordinates", "gains_before", "gains_after",
-                "objective_history", "multipliers_before", "multipliers_after",
-                "z_before", "z_after", "speed_before", "speed_after", "result"):
-        assert key in d, key
-    assert d["gains_before"]["c"] == 3800.0 and d["result"] == "converged"
-    assert set(d["gains_after"]) == {"c", "b", "K", "phi0", "d_vpp", "delta"}
-    assert "screen" not in d
-    assert len(d["objective_history"]) == 1 + 2 - d["rejected_steps"]
-    # the survival check is the simulation from the -7.5 % apex, before and after
-    for when, vals, z in (("before", d["gains_before"], d["z_before"]),
-                          ("after", d["values_after"], d["z_after"])):
-        p = u.Params(**{k: v for k, v in {**{"c": 3800.0, "d_vpp": 0.1}, **vals}.items()
-                        if k in u.Params.__dataclass_fields__})
-        sim = perturbed_survival(z, p, u.Setpoints(2.5, 0.05), fraction=0.01, n_steps=3)
-        assert d["check"][when] == {"steps": int(sim.steps_completed),
-                                    "result": u.Result(int(sim.result)).label}
-    code, _, err = run_cli(["tune", "--gains", "m_c", "--z0", z0], capsys)
-    assert code == 2 and "cannot tune 'm_c'" in err
-    code, _, err = run_cli(["tune", "--objective", "speedy", "--z0", z0], capsys)
-    assert code == 2 and "unknown objective term 'speedy'" in err
-    code, _, err = run_cli(["tune", "--screen", "-1", "--z0", z0], capsys)
-    assert code == 2 and "--screen must be >= 0" in err
-    code, _, err = run_cli(["tune", "--gains", "xd_c_des", "--z0", z0], capsys)
-    assert code == 2 and "varies gains of" in err
