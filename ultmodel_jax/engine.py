@@ -317,11 +317,76 @@ def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
     return e, max(1, min(e, int(event_batch)))
 
 
+# Lane fields that every iteration's plain step may change (`_plain_update`); the
+# others change only in the event path.
+_MOVING = (".hs.x", ".hs.t", ".dt", ".f0", ".pid_state", ".ev_prev", ".seg_steps")
+
+
+class _Packed:
+    """The layout of a pytree whose leaves share a leading lane axis, packed into a few
+    matrices in struct-of-arrays layout: every float64 component a row of a
+    `(rows, lanes)` float64 matrix, every int32 or bool component a row of an int32
+    matrix, each split into the leaves `moving(path)` selects and the rest. The pool
+    carries its lanes packed: gathering the lanes of the event path and scattering
+    them back are then a few operations, not one per leaf (about 40); the solver step
+    reads its state rows without a transpose; and the plain step rewrites only the
+    matrices of the fields it moves. Packing and unpacking are exact (bools as 0/1)."""
+
+    def __init__(self, tree, moving=lambda path: True):
+        leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
+        self.meta, self.rows = [], {}
+        for path, leaf in leaves:
+            kind = "f" if leaf.dtype == jnp.float64 else "i"
+            if kind == "i" and leaf.dtype not in (jnp.int32, jnp.bool_):
+                raise TypeError(f"cannot pack a leaf of dtype {leaf.dtype}")
+            group = kind + ("m" if moving(jax.tree_util.keystr(path)) else "s")
+            w = int(np.prod(leaf.shape[1:], dtype=int))
+            self.meta.append((group, self.rows.get(group, 0), w, leaf.shape[1:],
+                              leaf.dtype))
+            self.rows[group] = self.rows.get(group, 0) + w
+        self.treedef = jax.tree_util.tree_structure(tree)
+
+    def pack(self, tree, groups=None) -> dict:
+        """`{group: matrix}`, for `groups` (default all)."""
+        leaves = jax.tree_util.tree_leaves(tree)
+        n = leaves[0].shape[0]
+        groups = tuple(self.rows) if groups is None else groups
+        parts = {g: [] for g in groups}
+        for leaf, (g, _, w, _, _) in zip(leaves, self.meta, strict=True):
+            if g in parts:
+                m = leaf.reshape(n, w).T
+                parts[g].append(m if g[0] == "f" else m.astype(jnp.int32))
+        return {g: jnp.concatenate(ms, axis=0) for g, ms in parts.items()}
+
+    def moving_groups(self) -> tuple:
+        return tuple(g for g in self.rows if g[1] == "m")
+
+    def unpack(self, packed: dict):
+        n = next(iter(packed.values())).shape[1]
+        leaves = []
+        for g, a, w, shape, dtype in self.meta:
+            v = packed[g][a:a + w].T.reshape((n,) + shape)
+            if g[0] == "i":
+                v = (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
+            leaves.append(v)
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
+def _take_packed(packed, idx):
+    return {g: m[:, idx] for g, m in packed.items()}
+
+
+def _put_packed(packed, idx, sub):
+    return {g: m.at[:, idx].set(sub[g], mode="drop") for g, m in packed.items()}
+
+
 def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     n = cells.x0.shape[0]
     E, B = default_event_slots(n_lanes, opts, event_slots, event_batch)
     lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
         jnp.arange(n_lanes, dtype=jnp.int32))
+    lane_layout = _Packed(lanes, lambda path: path.startswith(_MOVING))
+    st_layout = _Packed(jax.eval_shape(lambda L: _soa_step(L, opts)[0], lanes))
     out0 = CellResult(
         steps=jnp.zeros((n,), jnp.int32),
         result=jnp.full((n,), Result.NOT_RUN, jnp.int32),
@@ -334,9 +399,15 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     stats0 = PoolStats(zero, zero, zero, zero)
 
     def cond(c):
-        return jnp.any(c[0].cell >= 0)
+        return jnp.any(lane_layout.unpack(c[0]).cell >= 0)
 
-    def events(sub, sub_st, head):
+    # The event path gets the gathered lanes packed and unpacks them itself: unpacked
+    # outside the `cond`, their ~55 leaves would cost a small kernel each, every
+    # iteration, also when no event is handled.
+    def events(sub_packed, st_packed, k, valid, head):
+        sub = lane_layout.unpack(sub_packed)
+        sub_st = st_layout.unpack(st_packed)
+        sub_st["k"], sub_st["valid"] = k, valid
         sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
             sub, sub_st)
         # a lane that was already done only needs to be reported and refilled
@@ -344,7 +415,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         sub_new = jax.tree_util.tree_map(
             lambda a, b: jnp.where(was_done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
             sub_new, sub)
-        fin = (fin | was_done) & sub_st["valid"] & (sub.cell >= 0)
+        fin = (fin | was_done) & valid & (sub.cell >= 0)
         res = jax.vmap(_result_of)(sub_new)
         rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
         new_idx = jnp.where(fin, head + rank, -1)
@@ -352,14 +423,16 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         sub_new = jax.tree_util.tree_map(
             lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
             fresh, sub_new)
-        return sub_new, fin, res
+        return lane_layout.pack(sub_new), fin, jnp.where(fin, sub.cell, n), res
 
-    def no_events(sub, sub_st, head):
-        fin = jnp.zeros_like(sub_st["valid"])
-        return sub, fin, jax.vmap(_result_of)(sub)
+    def no_events(sub_packed, st_packed, k, valid, head):
+        fin = jnp.zeros_like(valid)
+        res = jax.tree_util.tree_map(lambda o: jnp.zeros((E,) + o.shape[1:], o.dtype), out0)
+        return sub_packed, fin, jnp.full((E,), n, jnp.int32), res
 
     def body(c):
-        lanes, out, head, stats = c
+        packed, out, head, stats = c
+        lanes = lane_layout.unpack(packed)
         st, k_soa = _soa_step(lanes, opts)
         # lanes loaded done (invalid start, padding) also need the finish path
         need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
@@ -372,16 +445,16 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         (sel,) = jnp.nonzero(need, size=E, fill_value=n_lanes)
         valid = sel < n_lanes
         sel_c = jnp.minimum(sel, n_lanes - 1)
-        sub = _take(lanes, sel_c)
-        sub_st = _take(st, sel_c)
-        sub_st["k"] = jnp.moveaxis(k_soa[:, :, sel_c], -1, 0)
-        sub_st["valid"] = valid
-        sub_new, fin, res = jax.lax.cond(go, events, no_events, sub, sub_st, head)
-        dest = jnp.where(fin, sub.cell, n)
+        # the other fields are unchanged: their matrices are carried as they are
+        packed = {**packed, **lane_layout.pack(lanes, lane_layout.moving_groups())}
+        sub_new, fin, dest, res = jax.lax.cond(
+            go, events, no_events, _take_packed(packed, sel_c),
+            _take_packed(st_layout.pack(st), sel_c),
+            jnp.moveaxis(k_soa[:, :, sel_c], -1, 0), valid, head)
         out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
                                      res)
         head = head + jnp.sum(fin).astype(jnp.int32)
-        lanes = _put(lanes, jnp.where(valid & go, sel, n_lanes), sub_new)
+        packed = _put_packed(packed, jnp.where(valid & go, sel, n_lanes), sub_new)
         handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
             stats.iterations + 1,
@@ -389,9 +462,10 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
             stats.accepted_steps + jnp.sum(st["running"] & st["keep"] & ~st["need"])
             + handled,
             stats.deferred + jnp.where(go, jnp.maximum(n_need - E, 0), n_need))
-        return lanes, out, head, stats
+        return packed, out, head, stats
 
-    _, out, _, stats = jax.lax.while_loop(cond, body, (lanes, out0, head0, stats0))
+    _, out, _, stats = jax.lax.while_loop(cond, body, (lane_layout.pack(lanes), out0,
+                                                       head0, stats0))
     return out, stats
 
 

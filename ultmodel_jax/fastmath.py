@@ -63,7 +63,10 @@ def _sincos(x):
     k = jnp.round(x * _TWO_OVER_PI)
     r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
     s, c = _kernel_sin(r), _kernel_cos(r)
-    q = jnp.mod(k, 4.0)  # quadrant 0..3 (k is an integer-valued float)
+    # quadrant 0..3, k mod 4 without `jnp.mod` (k is an integer-valued float, so every
+    # operation here is exact; XLA:CPU treats a float remainder as expensive and will
+    # not fuse it into more than one consumer, which splits the vector field's loop)
+    q = k - 4.0 * jnp.floor(k * 0.25)
     sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
     return sin, cos

@@ -82,7 +82,9 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
     `interpolation_cls(t0=, t1=, y0=, y1=, k=)` expects."""
     ks = [f0]
     for i, row in enumerate(tab.a):
-        yi = _comb(y0, dt, row, ks)
+        # the stage's input is materialised once: otherwise every loop XLA splits the
+        # vector field into recomputes the combination (and reads all earlier stages)
+        yi = jax.lax.optimization_barrier(_comb(y0, dt, row, ks))
         # a barrier per stage: without it XLA:CPU fuses a stage into each of the later
         # stages that read it and evaluates the vector field again there
         ks.append(jax.lax.optimization_barrier(f(t0 + tab.c[i] * dt, yi, args)))
