@@ -12,10 +12,13 @@ event (1-4 % per iteration) waits, state frozen, until enough lanes wait (part o
 event buffer, or every running lane); then they are gathered into the small buffer,
 where `optimistix.Newton` locates each event on the solver's dense interpolant, the
 transition is applied, and a lane whose run finished (fall or N steps) writes its
-result and takes the next cell of the queue. So no lane idles while
-work is left (lane-use efficiency is reported; waiting lane-steps count as idle), and
-the costly event work is paid neither by every lane nor in every iteration. A waiting
-lane re-evaluates the same step (same inputs, same result).
+result and takes the next cell of the queue. The pool is carried packed (`_Packed`: a
+few `(rows, lanes)` matrices, the fields the plain step moves apart from the rest), so
+that gathering and scattering the event lanes are a few operations, not one per field.
+So no lane idles while work is left (lane-use efficiency is reported; waiting
+lane-steps count as idle), and the costly event work is paid neither by every lane
+nor in every iteration. A waiting lane re-evaluates the same step (same inputs, same
+result).
 
 Transitions use `hybrid.apply_transition`, the same code as `simulate`. Every lane's
 arithmetic depends only on its own cell: steps to fall and result codes do not depend
@@ -467,11 +470,3 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     _, out, _, stats = jax.lax.while_loop(cond, body, (lane_layout.pack(lanes), out0,
                                                        head0, stats0))
     return out, stats
-
-
-def _take(tree, idx):
-    return jax.tree_util.tree_map(lambda a: a[idx], tree)
-
-
-def _put(tree, idx, sub):
-    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, sub)
