@@ -222,7 +222,8 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
         apex_x[idx], apex_phi[idx] = res["apex_x"], res["apex_phi_d"]
         if bar is not None:
             bar.update(len(idx))
-            bar.set_postfix(survivors=int(np.sum(result[:idx[-1] + 1] == Result.COMPLETED)))
+            won = np.flatnonzero(result[:idx[-1] + 1] == Result.COMPLETED) // n_starts
+            bar.set_postfix(surviving_sets=len(np.unique(won)))
     if bar is not None:
         bar.close()
     shape = (int(n_samples), n_starts)
