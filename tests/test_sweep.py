@@ -193,3 +193,38 @@ def test_two_devices_and_two_processes_equal_one(tmp_path):
         np.testing.assert_array_equal(a[name].values, c[name].values)
     with open(one, "rb") as f1, open(multi, "rb") as f2:
         assert f1.read() == f2.read()
+
+
+def test_packed_lane_layout_round_trips_exactly():
+    # the engine carries its lanes packed into a few (rows, lanes) matrices; unpacking
+    # must give every leaf back bit for bit, with its dtype, whichever group it is in
+    import jax.numpy as jnp
+
+    from ultmodel_jax.engine import _Packed
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 3))
+    x[1, 2] = np.nan
+    tree = {"x": jnp.asarray(x), "t": jnp.asarray(rng.normal(size=5)),
+            "on": jnp.asarray([True, False, True, True, False]),
+            "code": jnp.asarray([0, -1, 7, 2**30, 3], jnp.int32),
+            "pair": (jnp.asarray(rng.normal(size=(5, 2, 2))), jnp.zeros(5, bool))}
+    lay = _Packed(tree, lambda path: path in ("['x']", "['on']"))
+    assert lay.rows == {"fm": 3, "fs": 5, "im": 1, "is": 2}
+    packed = lay.pack(tree)
+    assert {g: m.shape for g, m in packed.items()} == {
+        "fm": (3, 5), "fs": (5, 5), "im": (1, 5), "is": (2, 5)}
+    back = lay.unpack(packed)
+    for a, b in zip(jax_leaves(tree), jax_leaves(back), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # packing only the moving groups gives the same matrices for them
+    moving = lay.pack(tree, lay.moving_groups())
+    assert set(moving) == {"fm", "im"}
+    np.testing.assert_array_equal(np.asarray(moving["fm"]), np.asarray(packed["fm"]))
+
+
+def jax_leaves(tree):
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)

@@ -337,7 +337,7 @@ class _Packed:
 
     def __init__(self, tree, moving=lambda path: True):
         leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
-        self.meta, self.rows = [], {}
+        self.meta, self.rows = [], {}  # (group, first row, rows, shape, dtype) per leaf
         for path, leaf in leaves:
             kind = "f" if leaf.dtype == jnp.float64 else "i"
             if kind == "i" and leaf.dtype not in (jnp.int32, jnp.bool_):
@@ -347,7 +347,6 @@ class _Packed:
             self.meta.append((group, self.rows.get(group, 0), w, leaf.shape[1:],
                               leaf.dtype))
             self.rows[group] = self.rows.get(group, 0) + w
-        self.treedef = jax.tree_util.tree_structure(tree)
 
     def pack(self, tree, groups=None) -> dict:
         """`{group: matrix}`, for `groups` (default all)."""
@@ -388,7 +387,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     E, B = default_event_slots(n_lanes, opts, event_slots, event_batch)
     lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
         jnp.arange(n_lanes, dtype=jnp.int32))
-    lane_layout = _Packed(lanes, lambda path: path.startswith(_MOVING))
+    lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
     st_layout = _Packed(jax.eval_shape(lambda L: _soa_step(L, opts)[0], lanes))
     out0 = CellResult(
         steps=jnp.zeros((n,), jnp.int32),
