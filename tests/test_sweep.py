@@ -198,6 +198,7 @@ def test_two_devices_and_two_processes_equal_one(tmp_path):
 def test_packed_lane_layout_round_trips_exactly():
     # the engine carries its lanes packed into a few (rows, lanes) matrices; unpacking
     # must give every leaf back bit for bit, with its dtype, whichever group it is in
+    import jax
     import jax.numpy as jnp
 
     from ultmodel_jax.engine import _Packed
@@ -215,16 +216,11 @@ def test_packed_lane_layout_round_trips_exactly():
     assert {g: m.shape for g, m in packed.items()} == {
         "fm": (3, 5), "fs": (5, 5), "im": (1, 5), "is": (2, 5)}
     back = lay.unpack(packed)
-    for a, b in zip(jax_leaves(tree), jax_leaves(back), strict=True):
+    for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back),
+                    strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # packing only the moving groups gives the same matrices for them
     moving = lay.pack(tree, lay.moving_groups())
     assert set(moving) == {"fm", "im"}
     np.testing.assert_array_equal(np.asarray(moving["fm"]), np.asarray(packed["fm"]))
-
-
-def jax_leaves(tree):
-    import jax
-
-    return jax.tree_util.tree_leaves(tree)
