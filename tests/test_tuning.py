@@ -225,7 +225,6 @@ def test_tune_cli_json(capsys):
     from test_cli import run_cli
 
     from ultmodel_jax.figures import STABLE_GUESS
-    from ultmodel_jax.tuning import perturbed_survival
 
     z0 = json.dumps(STABLE_GUESS)
     code, out, _ = run_cli(["tune", "--xd-des", "2.5", "--l0-des", "0.05", "--set",
@@ -252,7 +251,8 @@ def test_tune_cli_json(capsys):
                           ("after", d["values_after"], d["z_after"])):
         p = u.Params(**{k: v for k, v in {**{"c": 3800.0, "d_vpp": 0.1}, **vals}.items()
                         if k in u.Params.__dataclass_fields__})
-        sim = perturbed_survival(z, p, u.Setpoints(2.5, 0.05), fraction=0.01, n_steps=3)
+        sim = tn.perturbed_survival(z, p, u.Setpoints(2.5, 0.05), fraction=0.01,
+                                    n_steps=3)
         assert d["check"][when] == {"steps": int(sim.steps_completed),
                                     "result": u.Result(int(sim.result)).label}
     code, _, err = run_cli(["tune", "--gains", "m_c", "--z0", z0], capsys)

@@ -63,7 +63,6 @@ SCALES = ("log", "linear")
 class Screen:
     """What `screen_gains` found: per gain set (rows) and start (columns)."""
 
-    names: tuple
     box: dict  # name -> (low, high, scale), as checked by `check_box`
     values: dict  # name -> (n_samples,) array
     start_speeds: tuple  # m/s, one per start
@@ -74,6 +73,11 @@ class Screen:
     n_steps: int
     seconds: float
     jit_s: float
+
+    @property
+    def names(self) -> tuple:
+        """The screened gains, in the box's order."""
+        return tuple(self.box)
 
     @property
     def n_samples(self) -> int:
@@ -227,7 +231,7 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
     if bar is not None:
         bar.close()
     shape = (int(n_samples), n_starts)
-    return Screen(names=tuple(box), box=box, values=values, start_speeds=tuple(fr * xd),
+    return Screen(box=box, values=values, start_speeds=tuple(fr * xd),
                   steps=steps.reshape(shape), result=result.reshape(shape),
                   apex_x=apex_x.reshape(shape + (10,)), apex_phi_d=apex_phi.reshape(shape),
                   n_steps=int(n_steps), seconds=stats.jit_s + stats.run_s,
