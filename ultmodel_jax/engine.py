@@ -154,14 +154,16 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     """One solver step of every lane, with event detection (no transition yet),
     computed in struct-of-arrays layout.
 
-    Under `vmap` the lane state is `(lanes, 10)`: each state component is a strided
-    column. Here the RK step, the vector field and the event functions run on
-    `(10, lanes)` arrays (each component a contiguous row; the model's functions are
-    elementwise, so they accept it as is): the Tsit5 step of 512 lanes measured
-    0.31-0.37 us per lane this way against 0.54-0.78 us vmapped (this CPU, noisy).
-    Per lane the arithmetic is that of a per-lane step; diffrax's step-size controller
-    is vmapped over the lane axis (it reduces over the state). The stage increments
-    `k` stay `(stages, 10, lanes)`: only the event path reads them, for its few lanes."""
+    `lanes` is in struct-of-arrays layout (`_Packed.unpack_soa`): every leaf has the
+    lane axis last, so the state is `(10, lanes)`, each component a contiguous row, and
+    the RK step, the vector field and the event functions (elementwise in the model)
+    run on rows; the returned step record is in the same layout. XLA:CPU handles a
+    transpose inside a fused loop badly (it indexes element by element): vmapping the
+    step over `(lanes, 10)` states cost about 2x. The error norm of the step-size
+    controller is computed here on the rows, with diffrax's formula (`_scaled_norm`),
+    and diffrax's `PIDController.adapt_step_size` then runs per lane on that norm.
+    The stage increments `k` stay `(stages, 10, lanes)`: only the event path reads them,
+    for its few lanes."""
     hs = lanes.hs
     running = (lanes.cell >= 0) & ~hs.done
     args = _args(hs, lanes.params, lanes.setpoints, lanes.thresholds)
@@ -169,19 +171,20 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     t_lim = hs.t_phase_start + lanes.thresholds.t_phase_max
     t1 = jnp.minimum(t0 + lanes.dt, t_lim)
     t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
-    x = hs.x.T
+    x = hs.x
     tab = rk.tableau(opts.solver)
     y1, y_err, f1, k = jax.lax.optimization_barrier(
-        rk.step(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0.T, args))
-    pid = _pid(opts)
+        rk.step(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0, args))
+    err = _scaled_norm(x, y1, y_err, opts)
+    pid = _prescaled_pid()
     keep, next_t0, next_t1, _, pid_state, _ = jax.vmap(
-        lambda a, b, y0, y, e, ps: pid.adapt_step_size(a, b, y0, y, None, e,
-                                                       tab.error_order, ps),
-        in_axes=(0, 0, 1, 1, 1, 0))(t0, t1, x, y1, y_err, lanes.pid_state)
+        lambda a, b, e, ps: pid.adapt_step_size(a, b, _ZERO1, _ZERO1, None, e[None],
+                                                tab.error_order, ps))(
+        t0, t1, err, lanes.pid_state)
     finite = jnp.all(jnp.isfinite(y1), axis=0)
     keep = keep & finite
     ev_new = _event_values(t1, y1, args)  # (6, lanes)
-    ev_prev = lanes.ev_prev.T
+    ev_prev = lanes.ev_prev
     up = (ev_new > 0) & (ev_prev <= 0)
     down = (ev_new <= 0) & (ev_prev > 0)
     trig = jnp.where(_DIRS[:, None], up, down) & keep[None, :]
@@ -196,15 +199,39 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     failure = jnp.where(seg_steps > opts.max_solver_steps, Result.SOLVER_MAX_STEPS,
                         failure)
     need = running & (any_trig | at_limit | (failure != 0))
-    st = dict(y1=y1.T, f1=f1.T, keep=keep, dt_next=dt_next, pid_state=pid_state,
-              ev_new=ev_new.T, trig=any_trig, idx=idx, t_guess=t_guess,
+    st = dict(y1=y1, f1=f1, keep=keep, dt_next=dt_next, pid_state=pid_state,
+              ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
               seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
               running=running, need=need, t0=t0, t1=t1)
     return st, k
 
 
+_ZERO1 = np.zeros((1,))
+
+
+def _scaled_norm(y0, y1, y_err, opts: SolverOptions):
+    """The error norm of `PIDController(rtol, atol, norm=_rms_norm)`, for states in
+    row layout `(10, lanes)`: diffrax's `_scale` (a candidate with a NaN is replaced by
+    `y0`; `y_err / (atol + max(|y0|, |y1|) rtol)`) and `_rms_norm`, per lane, with the
+    same operations in the same order."""
+    nan = jnp.any(jnp.isnan(y1), axis=0)
+    y1 = jnp.where(nan[None, :], y0, y1)
+    scaled = y_err / (opts.atol + jnp.maximum(jnp.abs(y0), jnp.abs(y1)) * opts.rtol)
+    return _rms_norm(scaled)
+
+
+def _prescaled_pid():
+    """diffrax's `PIDController` (its default coefficients, as `_pid`) applied to an
+    error norm computed beforehand (`_scaled_norm`): given `y0 = y1 = 0` and the
+    1-vector `y_error = [norm]`, its scaling `norm / (1 + 0 * 0)` returns the norm
+    exactly. Its step-size logic is diffrax's; its `rtol`/`atol` are only that
+    identity."""
+    return diffrax.PIDController(rtol=0.0, atol=1.0, norm=lambda v: v[0])
+
+
 def _plain_update(L: Lane, st) -> Lane:
-    """Accept or reject a step that crossed no event (all lanes, elementwise)."""
+    """Accept or reject a step that crossed no event (all lanes, elementwise; `L` and
+    `st` in struct-of-arrays layout, a lane's mask broadcasts over its rows)."""
     running = st["running"]
     accept = running & st["keep"] & ~st["need"]
     hs = eqx.tree_at(lambda h: (h.x, h.t), L.hs,
@@ -335,17 +362,17 @@ class _Packed:
     reads its state rows without a transpose; and the plain step rewrites only the
     matrices of the fields it moves. Packing and unpacking are exact (bools as 0/1)."""
 
-    def __init__(self, tree, moving=lambda path: True):
+    def __init__(self, tree, moving=lambda path: True, lane_axis=0):
         leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
         self.meta, self.rows = [], {}  # (group, first row, rows, shape, dtype) per leaf
         for path, leaf in leaves:
+            shape = leaf.shape[1:] if lane_axis == 0 else leaf.shape[:-1]
             kind = "f" if leaf.dtype == jnp.float64 else "i"
             if kind == "i" and leaf.dtype not in (jnp.int32, jnp.bool_):
                 raise TypeError(f"cannot pack a leaf of dtype {leaf.dtype}")
             group = kind + ("m" if moving(jax.tree_util.keystr(path)) else "s")
-            w = int(np.prod(leaf.shape[1:], dtype=int))
-            self.meta.append((group, self.rows.get(group, 0), w, leaf.shape[1:],
-                              leaf.dtype))
+            w = int(np.prod(shape, dtype=int))
+            self.meta.append((group, self.rows.get(group, 0), w, shape, leaf.dtype))
             self.rows[group] = self.rows.get(group, 0) + w
 
     def pack(self, tree, groups=None) -> dict:
@@ -359,6 +386,29 @@ class _Packed:
                 m = leaf.reshape(n, w).T
                 parts[g].append(m if g[0] == "f" else m.astype(jnp.int32))
         return {g: jnp.concatenate(ms, axis=0) for g, ms in parts.items()}
+
+    def pack_soa(self, tree, groups=None) -> dict:
+        """`pack` for a tree in struct-of-arrays layout (lane axis last, as
+        `unpack_soa` returns it): no transposes."""
+        leaves = jax.tree_util.tree_leaves(tree)
+        groups = tuple(self.rows) if groups is None else groups
+        parts = {g: [] for g in groups}
+        for leaf, (g, _, w, shape, _) in zip(leaves, self.meta, strict=True):
+            if g in parts:
+                m = leaf.reshape(w, leaf.shape[-1]) if shape else leaf[None, :]
+                parts[g].append(m if g[0] == "f" else m.astype(jnp.int32))
+        return {g: jnp.concatenate(ms, axis=0) for g, ms in parts.items()}
+
+    def unpack_soa(self, packed: dict):
+        """The tree in struct-of-arrays layout: each leaf `shape + (lanes,)`."""
+        n = next(iter(packed.values())).shape[1]
+        leaves = []
+        for g, a, w, shape, dtype in self.meta:
+            v = packed[g][a:a + w].reshape(shape + (n,))
+            if g[0] == "i":
+                v = (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
+            leaves.append(v)
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
     def moving_groups(self) -> tuple:
         return tuple(g for g in self.rows if g[1] == "m")
@@ -379,7 +429,18 @@ def _take_packed(packed, idx):
 
 
 def _put_packed(packed, idx, sub):
-    return {g: m.at[:, idx].set(sub[g], mode="drop") for g, m in packed.items()}
+    """Lane `idx[j]` takes column `j` of `sub` (an index out of range: none).
+
+    A select of a gather, not a scatter: the pool's loop carries these matrices, and a
+    scatter into them made XLA:CPU split the loop body into more kernels (about 10 %
+    slower per lane-step, measured)."""
+    n = next(iter(packed.values())).shape[1]
+    e = idx.shape[0]
+    slot = jnp.full((n,), e, jnp.int32).at[idx].set(jnp.arange(e, dtype=jnp.int32),
+                                                    mode="drop")
+    hit = slot < e
+    slot = jnp.minimum(slot, e - 1)
+    return {g: jnp.where(hit[None, :], sub[g][:, slot], m) for g, m in packed.items()}
 
 
 def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
@@ -388,7 +449,9 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
         jnp.arange(n_lanes, dtype=jnp.int32))
     lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
-    st_layout = _Packed(jax.eval_shape(lambda L: _soa_step(L, opts)[0], lanes))
+    st_layout = _Packed(jax.eval_shape(
+        lambda P: _soa_step(lane_layout.unpack_soa(P), opts)[0], lane_layout.pack(lanes)),
+        lane_axis=-1)
     out0 = CellResult(
         steps=jnp.zeros((n,), jnp.int32),
         result=jnp.full((n,), Result.NOT_RUN, jnp.int32),
@@ -434,11 +497,11 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
 
     def body(c):
         packed, out, head, stats = c
-        lanes = lane_layout.unpack(packed)
+        lanes = lane_layout.unpack_soa(packed)
         st, k_soa = _soa_step(lanes, opts)
         # lanes loaded done (invalid start, padding) also need the finish path
         need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
-        lanes = jax.vmap(_plain_update)(lanes, st)
+        lanes = _plain_update(lanes, st)
         n_need = jnp.sum(need)
         n_active = jnp.sum(lanes.cell >= 0)
         go = (n_need >= B) | ((n_need > 0) & (n_need >= n_active))
@@ -448,10 +511,10 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         valid = sel < n_lanes
         sel_c = jnp.minimum(sel, n_lanes - 1)
         # the other fields are unchanged: their matrices are carried as they are
-        packed = {**packed, **lane_layout.pack(lanes, lane_layout.moving_groups())}
+        packed = {**packed, **lane_layout.pack_soa(lanes, lane_layout.moving_groups())}
         sub_new, fin, dest, res = jax.lax.cond(
             go, events, no_events, _take_packed(packed, sel_c),
-            _take_packed(st_layout.pack(st), sel_c),
+            _take_packed(st_layout.pack_soa(st), sel_c),
             jnp.moveaxis(k_soa[:, :, sel_c], -1, 0), valid, head)
         out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
                                      res)
