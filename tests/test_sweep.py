@@ -224,3 +224,43 @@ def test_packed_lane_layout_round_trips_exactly():
     moving = lay.pack(tree, lay.moving_groups())
     assert set(moving) == {"fm", "im"}
     np.testing.assert_array_equal(np.asarray(moving["fm"]), np.asarray(packed["fm"]))
+    # struct-of-arrays views: every leaf with the lane axis last, bit for bit, and back
+    soa = lay.unpack_soa(packed)
+    for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(soa),
+                    strict=True):
+        assert a.dtype == b.dtype and b.shape == a.shape[1:] + (5,)
+        np.testing.assert_array_equal(np.moveaxis(np.asarray(a), 0, -1), np.asarray(b))
+    again = lay.pack_soa(soa)
+    for g in packed:
+        np.testing.assert_array_equal(np.asarray(again[g]), np.asarray(packed[g]))
+    # a layout built from a struct-of-arrays tree (the engine's step record)
+    lay2 = _Packed(soa, lambda path: path in ("['x']", "['on']"), lane_axis=-1)
+    assert lay2.rows == lay.rows
+    back2 = lay2.unpack(lay2.pack_soa(soa))
+    for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(back2),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_put_packed_writes_the_selected_lanes_only():
+    # the event lanes are written back by a select of a gather: lane idx[j] takes
+    # column j of the update, an index out of range writes nothing
+    import jax.numpy as jnp
+
+    from ultmodel_jax.engine import _put_packed
+
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(4, 9))
+    k = rng.integers(-5, 5, size=(2, 9)).astype(np.int32)
+    sub_m = rng.normal(size=(4, 3))
+    sub_k = rng.integers(10, 20, size=(2, 3)).astype(np.int32)
+    idx = np.array([7, 9, 2], np.int32)  # 9: out of range (a slot without a lane)
+    out = _put_packed({"f": jnp.asarray(m), "i": jnp.asarray(k)}, jnp.asarray(idx),
+                      {"f": jnp.asarray(sub_m), "i": jnp.asarray(sub_k)})
+    want_m, want_k = m.copy(), k.copy()
+    for j, i in enumerate(idx):
+        if i < 9:
+            want_m[:, i], want_k[:, i] = sub_m[:, j], sub_k[:, j]
+    np.testing.assert_array_equal(np.asarray(out["f"]), want_m)
+    np.testing.assert_array_equal(np.asarray(out["i"]), want_k)
+    assert out["i"].dtype == jnp.int32

@@ -360,7 +360,13 @@ class _Packed:
     carries its lanes packed: gathering the lanes of the event path and scattering
     them back are then a few operations, not one per leaf (about 40); the solver step
     reads its state rows without a transpose; and the plain step rewrites only the
-    matrices of the fields it moves. Packing and unpacking are exact (bools as 0/1)."""
+    matrices of the fields it moves. Packing and unpacking are exact (bools as 0/1).
+    `unpack_soa`/`pack_soa` are the same in struct-of-arrays view (each leaf with its
+    lane axis last, as the solver step works on it; no transposes); `lane_axis=-1`
+    builds the layout from a tree in that view. Keeping every field in one fused
+    matrix per group matters: with the moving fields split into a matrix each, the pool
+    measured 0.95x the speed of the previous engine, against 1.18x unsplit (two runs
+    of the same A/B script)."""
 
     def __init__(self, tree, moving=lambda path: True, lane_axis=0):
         leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
