@@ -435,7 +435,8 @@ def _take_packed(packed, idx):
 
 
 def _put_packed(packed, idx, sub):
-    """Lane `idx[j]` takes column `j` of `sub` (an index out of range: none).
+    """Lane `idx[j]` takes column `j` of `sub` (an index out of range: none; the
+    indices in range must be distinct, as `jnp.nonzero` gives them).
 
     A select of a gather, not a scatter: the pool's loop carries these matrices, and a
     scatter into them made XLA:CPU split the loop body into more kernels (about 10 %
