@@ -158,8 +158,10 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     lane axis last, so the state is `(10, lanes)`, each component a contiguous row, and
     the RK step, the vector field and the event functions (elementwise in the model)
     run on rows; the returned step record is in the same layout. XLA:CPU handles a
-    transpose inside a fused loop badly (it indexes element by element): vmapping the
-    step over `(lanes, 10)` states cost about 2x. The error norm of the step-size
+    transpose inside a fused loop badly (it indexes element by element): with the
+    controller and the plain update vmapped over `(lanes, 10)` views, step, controller,
+    events and update measured 702-749 ns per lane in isolation, against 342 ns so
+    (512 lanes, one CPU device). The error norm of the step-size
     controller is computed here on the rows, with diffrax's formula (`_scaled_norm`),
     and diffrax's `PIDController.adapt_step_size` then runs per lane on that norm.
     The stage increments `k` stay `(stages, 10, lanes)`: only the event path reads them,
