@@ -383,49 +383,35 @@ class _Packed:
             self.meta.append((group, self.rows.get(group, 0), w, shape, leaf.dtype))
             self.rows[group] = self.rows.get(group, 0) + w
 
-    def pack(self, tree, groups=None) -> dict:
-        """`{group: matrix}`, for `groups` (default all)."""
+    def pack(self, tree, groups=None, soa=False) -> dict:
+        """`{group: matrix}`, for `groups` (default all); `soa`: `tree` is in
+        struct-of-arrays view (lane axis last, as `unpack_soa` returns it)."""
         leaves = jax.tree_util.tree_leaves(tree)
-        n = leaves[0].shape[0]
         groups = tuple(self.rows) if groups is None else groups
         parts = {g: [] for g in groups}
         for leaf, (g, _, w, _, _) in zip(leaves, self.meta, strict=True):
             if g in parts:
-                m = leaf.reshape(n, w).T
+                m = (leaf.reshape(w, leaf.shape[-1]) if soa
+                     else leaf.reshape(leaf.shape[0], w).T)
                 parts[g].append(m if g[0] == "f" else m.astype(jnp.int32))
         return {g: jnp.concatenate(ms, axis=0) for g, ms in parts.items()}
 
     def pack_soa(self, tree, groups=None) -> dict:
-        """`pack` for a tree in struct-of-arrays layout (lane axis last, as
-        `unpack_soa` returns it): no transposes."""
-        leaves = jax.tree_util.tree_leaves(tree)
-        groups = tuple(self.rows) if groups is None else groups
-        parts = {g: [] for g in groups}
-        for leaf, (g, _, w, shape, _) in zip(leaves, self.meta, strict=True):
-            if g in parts:
-                m = leaf.reshape(w, leaf.shape[-1]) if shape else leaf[None, :]
-                parts[g].append(m if g[0] == "f" else m.astype(jnp.int32))
-        return {g: jnp.concatenate(ms, axis=0) for g, ms in parts.items()}
+        return self.pack(tree, groups, soa=True)
 
     def unpack_soa(self, packed: dict):
-        """The tree in struct-of-arrays layout: each leaf `shape + (lanes,)`."""
-        n = next(iter(packed.values())).shape[1]
-        leaves = []
-        for g, a, w, shape, dtype in self.meta:
-            v = packed[g][a:a + w].reshape(shape + (n,))
-            if g[0] == "i":
-                v = (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
-            leaves.append(v)
-        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+        """The tree in struct-of-arrays view: each leaf `shape + (lanes,)`."""
+        return self.unpack(packed, soa=True)
 
     def moving_groups(self) -> tuple:
         return tuple(g for g in self.rows if g[1] == "m")
 
-    def unpack(self, packed: dict):
+    def unpack(self, packed: dict, soa=False):
         n = next(iter(packed.values())).shape[1]
         leaves = []
         for g, a, w, shape, dtype in self.meta:
-            v = packed[g][a:a + w].T.reshape((n,) + shape)
+            rows = packed[g][a:a + w]
+            v = rows.reshape(shape + (n,)) if soa else rows.T.reshape((n,) + shape)
             if g[0] == "i":
                 v = (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
             leaves.append(v)
