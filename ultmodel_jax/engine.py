@@ -114,10 +114,6 @@ def _rms_norm(x):
     return jnp.sqrt(acc / x.shape[0])
 
 
-def _pid(opts: SolverOptions):
-    return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol, norm=_rms_norm)
-
-
 def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
     """A lane loaded with cell `i` (`cell = -1`, idle, if `i` is out of range)."""
     n = cells.x0.shape[0]
@@ -130,8 +126,10 @@ def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
     # A fixed small first step (the controller grows it by up to 10x per step); cheaper
     # than diffrax's initial-step selection.
     dt0 = jnp.asarray(INITIAL_DT, jnp.float64)
-    _, pid_state = _pid(opts).init(_TERM, 0.0, th.t_phase_max, x0, dt0, args,
-                                   opts.solver.func, rk.tableau(opts.solver).error_order)
+    # (with a given first step, `init` only builds the controller's state)
+    _, pid_state = _prescaled_pid().init(_TERM, 0.0, th.t_phase_max, x0, dt0, args,
+                                         opts.solver.func,
+                                         rk.tableau(opts.solver).error_order)
     in_range = (i >= 0) & (i < n)
     return Lane(
         hs=hs,
@@ -223,7 +221,7 @@ def _scaled_norm(y0, y1, y_err, opts: SolverOptions):
 
 
 def _prescaled_pid():
-    """diffrax's `PIDController` (its default coefficients, as `_pid`) applied to an
+    """diffrax's `PIDController` (its default coefficients) applied to an
     error norm computed beforehand (`_scaled_norm`): given `y0 = y1 = 0` and the
     1-vector `y_error = [norm]`, its scaling `norm / (1 + 0 * 0)` returns the norm
     exactly. Its step-size logic is diffrax's; its `rtol`/`atol` are only that
