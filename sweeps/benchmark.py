@@ -14,9 +14,9 @@ lanes, a mixed grid.
 prints `us_per_lane_hop` (run time / simulated hops, a hop = one step completed or the
 step a fall ended in), `jit_s`, `run_s`, `lane_efficiency`, `survivor_fraction`,
 `scipy_us_per_lane_hop` (tests/reference_model.py, DOP853 at the same rtol 1e-9 / atol
-1e-10, serial, on a subsample) and `ratio_vs_scipy`. `--solver Dopri8 --rtol 1e-11
---atol 1e-12` runs the engine with another diffrax solver and tolerances (the SciPy
-reference stays at 1e-9 / 1e-10).
+1e-10, serial, on a subsample) and `ratio_vs_scipy`. The engine runs the sweeps'
+default, Dopri8; `--solver Tsit5 --rtol 1e-11 --atol 1e-12` runs it with another
+diffrax solver and tolerances (the SciPy reference stays at 1e-9 / 1e-10).
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ def main(argv=None):
     ap.add_argument("--scipy-cells", type=int, default=4)
     ap.add_argument("--half-width", type=float, default=0.04,
                     help="offset range: d_y_c +- W (m), d_xd_c +- 10 W (m/s)")
-    ap.add_argument("--solver", choices=SWEEP_SOLVERS, default="Tsit5",
-                    help="the engine's solver (diffrax), default Tsit5")
+    ap.add_argument("--solver", choices=SWEEP_SOLVERS, default="Dopri8",
+                    help="the engine's solver (diffrax), default Dopri8 (the sweeps')")
     ap.add_argument("--rtol", type=float, default=1e-9)
     ap.add_argument("--atol", type=float, default=1e-10)
     ap.add_argument("--json", action="store_true")

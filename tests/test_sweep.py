@@ -1,8 +1,9 @@
 """Steps-to-fall sweeps: the lane-refill engine against `simulate`, batch independence,
 resume after interruption, bad grids, multiple devices and processes.
 
-References: `simulate` (diffrax diffeqsolve per segment) cell by cell, with the same
-solver (the default Tsit5, and Dopri5): same steps to fall and result codes,
+References: `simulate` (diffrax diffeqsolve per segment) cell by cell, with Tsit5
+(simulate's default) for the sweeps' default Dopri8, and with the same solver for
+Tsit5 and Dopri5: same steps to fall and result codes,
 last apex state within 1e-6 (both at rtol 1e-9; the engine keeps the step size across a
 transition where diffeqsolve re-selects it, so they are not bitwise equal).
 
@@ -25,7 +26,7 @@ from conftest import MULTI_STEP_START
 
 import ultmodel_jax as u
 from ultmodel_jax.results import Result
-from ultmodel_jax.sweep import open_sweep, parse_axis, steps_to_fall
+from ultmodel_jax.sweep import DEFAULT_OPTS, open_sweep, parse_axis, steps_to_fall
 
 P, S = u.Params(c=3800.0), u.Setpoints(2.5, 0.05)
 AXES = {"d_y_c": "-0.02:0.02:3", "d_thetad": "-0.2:0.2:3"}
@@ -38,7 +39,9 @@ def small():
     return ds, stats
 
 
-def _check_against_simulate(ds, opts):
+def _check_against_simulate(ds, opts, states=True):
+    """`ds` (run with `opts`) against `simulate` with the same solver, cell by cell:
+    steps to fall, result codes and (`states`) the last apex state."""
     assert ds.steps_to_fall.dims == ("d_y_c", "d_thetad")
     assert int(ds.steps_to_fall.max()) >= 3  # several steps really happen
     assert ds.attrs["solver_solver"] == type(opts.solver).__name__
@@ -52,25 +55,51 @@ def _check_against_simulate(ds, opts):
             assert int(ds.result[i, j]) == int(sim.result)
             k = int(sim.steps_completed) - (int(sim.result) == Result.COMPLETED)
             valid = np.asarray(sim.apex.valid)
-            if valid.any():
+            if valid.any() and states:
                 last = np.flatnonzero(valid)[-1]
                 np.testing.assert_allclose(ds.apex_state[i, j].values,
                                            np.asarray(sim.apex.state[last]), atol=1e-6)
             assert k >= 0
 
 
-def test_sweep_equals_simulate_per_cell(small):
-    ds, stats = small
-    _check_against_simulate(ds, u.SolverOptions())
-    assert 0 < stats.lane_efficiency <= 1
-
-
-def test_sweep_with_another_solver_equals_simulate_with_it():
-    # the engine runs the tableau of `opts.solver` (and records it), not always Tsit5
-    opts = u.SolverOptions(solver=diffrax.Dopri5())
+@pytest.mark.parametrize("solver", [diffrax.Tsit5(), diffrax.Dopri5()])
+def test_sweep_equals_simulate_per_cell(solver):
+    # the engine runs the tableau of `opts.solver` (and records it)
+    opts = u.SolverOptions(solver=solver)
     ds, stats = steps_to_fall(AXES, P, S, opts=opts, **KW)
     _check_against_simulate(ds, opts)
     assert 0 < stats.lane_efficiency <= 1
+
+
+def test_default_sweep_tracks_the_scipy_reference_and_simulate(small):
+    """The sweeps' default, Dopri8, against SciPy's DOP853 at rtol 1e-12 (steps to fall,
+    last apex states within 1e-7) and against `simulate` with Dopri8 (steps to fall and
+    result codes; not the states: `simulate` locates events on diffrax's Dopri8
+    interpolant alone, a degree-6 polynomial in the step fraction, and its states are
+    2.7e-6 off the sweep's here). Located on that interpolant alone, the sweep's
+    events put its apex states about 1e-6 off the reference too (measured before the
+    engine polished each event on a fresh step, `engine._polish_event`)."""
+    from reference_model import RefParams, simulate_ref
+
+    ds, stats = small
+    assert ds.attrs["solver_solver"] == "Dopri8" == type(DEFAULT_OPTS.solver).__name__
+    assert 0 < stats.lane_efficiency <= 1
+    rp = RefParams(c=3800.0, xd_c_des=2.5, l0_des=0.05)
+    worst = 0.0
+    for i, dy in enumerate(ds.d_y_c.values):
+        for j, dth in enumerate(ds.d_thetad.values):
+            x0 = MULTI_STEP_START.copy()
+            x0[1] += dy
+            x0[9] += dth
+            events, res = simulate_ref(x0, rp, 10, rtol=1e-12, atol=1e-13)
+            n_td = sum(e[0] == "touchdown" for e in events)
+            assert int(ds.steps_to_fall[i, j]) == max(n_td - 1, 0)
+            apex = [e[2] for e in events if e[0] == "apex"]
+            if apex:
+                worst = max(worst, float(np.max(np.abs(ds.apex_state[i, j].values
+                                                       - apex[-1]))))
+    assert worst < 1e-7, worst
+    _check_against_simulate(ds, DEFAULT_OPTS, states=False)
 
 
 @pytest.mark.parametrize("solver", [diffrax.Kvaerno5(), diffrax.Heun()])

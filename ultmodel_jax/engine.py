@@ -5,12 +5,13 @@ lane refill.
 waits for the slowest lane of every segment, and for the slowest run of the batch. The
 engine instead runs a single `lax.while_loop` whose body is *one solver step for every
 lane*: an unrolled explicit RK step on the tableau of the chosen diffrax solver
-(`rk.step`; Tsit5 by default, or e.g. Dopri5, Dopri8), diffrax's
+(`rk.step`; sweeps default to Dopri8, or e.g. Tsit5, Dopri5), diffrax's
 `PIDController.adapt_step_size`, and event detection by sign change, computed for all
 lanes at once in struct-of-arrays layout (`_soa_step`). A lane whose step crossed an
 event (1-4 % per iteration) waits, state frozen, until enough lanes wait (part of the
 event buffer, or every running lane); then they are gathered into the small buffer,
 where `optimistix.Newton` locates each event on the solver's dense interpolant, the
+event time and state are polished on a fresh step to it (`_polish_event`), the
 transition is applied, and a lane whose run finished (fall or N steps) writes its
 result and takes the next cell of the queue. The pool is carried packed (`_Packed`: a
 few `(rows, lanes)` matrices, the fields the plain step moves apart from the rest), so
@@ -162,8 +163,10 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     (512 lanes, one CPU device). The error norm of the step-size
     controller is computed here on the rows, with diffrax's formula (`_scaled_norm`),
     and diffrax's `PIDController.adapt_step_size` then runs per lane on that norm.
-    The stage increments `k` stay `(stages, 10, lanes)`: only the event path reads them,
-    for its few lanes."""
+    The stages' vector-field values come back as they are (a tuple of `(10, lanes)`):
+    only the event path needs them, for its few lanes, which it selects first (stacking
+    them for all lanes and gathering from the stack cost about 10 % of a Dopri8
+    iteration, measured under the profiler)."""
     hs = lanes.hs
     running = (lanes.cell >= 0) & ~hs.done
     args = _args(hs, lanes.params, lanes.setpoints, lanes.thresholds)
@@ -173,7 +176,7 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
     x = hs.x
     tab = rk.tableau(opts.solver)
-    y1, y_err, f1, k = jax.lax.optimization_barrier(
+    y1, y_err, f1, fs = jax.lax.optimization_barrier(
         rk.step(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0, args))
     err = _scaled_norm(x, y1, y_err, opts)
     pid = _prescaled_pid()
@@ -203,7 +206,7 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
               ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
               seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
               running=running, need=need, t0=t0, t1=t1)
-    return st, k
+    return st, fs
 
 
 _ZERO1 = np.zeros((1,))
@@ -255,8 +258,8 @@ def _plain_update(L: Lane, st) -> Lane:
 
 def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
     """For a lane whose step crossed an event (or hit a limit): locate the event on the
-    dense interpolant, apply the transition, restart the solver. Returns the lane and
-    whether its run finished."""
+    dense interpolant, polish it on a fresh step (`_polish_event`), apply the
+    transition, restart the solver. Returns the lane and whether its run finished."""
     hs = L.hs
     args = _args(hs, L.params, L.setpoints, L.thresholds)
     interp = rk.tableau(opts.solver).interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x,
@@ -272,7 +275,8 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
                          st["t_guess"], options=dict(lower=st["t0"], upper=st["t1"]),
                          throw=False, max_steps=64)
     t_ev = jnp.clip(sol.value, st["t0"], st["t1"])
-    x_ev = interp.evaluate(t_ev)
+    t_ev, x_ev = _polish_event(rk.tableau(opts.solver), st["t0"], hs.x, L.f0, args,
+                               t_ev, st["idx"], st["t1"])
     event = jnp.where(trig, st["idx"], ev.EV_NONE)
     t_tr = jnp.where(trig, t_ev, st["t1"])
     x_tr = jnp.where(trig, x_ev, st["y1"])
@@ -297,6 +301,27 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
          jnp.where(is_apex, new_hs.phi_d, L.apex_phi_d)),
     )
     return new, new.hs.done
+
+
+def _polish_event(tab, t0, x0, f0, args, t_ev, idx, t1):
+    """The event time and state, polished on a fresh solver step from `(t0, x0)`.
+
+    The root on the dense interpolant is only as good as the interpolant, and
+    diffrax's `Dopri8` interpolant is far less accurate inside a step than the step's
+    solution (measured on an oscillator at rtol 1e-9: 2.9e-8 at 0.3 of a step against
+    1.2e-9 at the steps' ends). So the state at the interpolant's root comes from a
+    step from `t0` to it (shorter than the accepted step, so at least as accurate),
+    and one Newton correction of the time on that state (the event function's rate by
+    `jax.jvp` along the vector field, which the step returns at its end, FSAL) moves
+    time and state to the root to first order: the correction is of the size of the
+    interpolant's error, so the neglected term (half its square times the state's
+    second derivative) is far below the step's own error."""
+    y, _, f, _ = rk.step(tab, ctl.vector_field, t0, x0, t_ev - t0, f0, args)
+    g, dg = jax.jvp(lambda t, x: _event_values(t, x, args)[idx], (t_ev, y),
+                    (jnp.ones_like(t_ev), f))
+    dt = -g / dg
+    dt = jnp.clip(t_ev + jnp.where(jnp.isfinite(dt), dt, 0.0), t0, t1) - t_ev
+    return t_ev + dt, y + dt * f
 
 
 def _result_of(L: Lane) -> CellResult:
@@ -465,7 +490,9 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     def events(sub_packed, st_packed, k, valid, head):
         sub = lane_layout.unpack(sub_packed)
         sub_st = st_layout.unpack(st_packed)
-        sub_st["k"], sub_st["valid"] = k, valid
+        # the stage increments of the selected lanes only, `(lanes, stages, 10)`
+        k = rk.increments(k, sub_st["t1"] - sub_st["t0"])
+        sub_st["k"], sub_st["valid"] = jnp.moveaxis(k, -1, 0), valid
         sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
             sub, sub_st)
         # a lane that was already done only needs to be reported and refilled
@@ -491,7 +518,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     def body(c):
         packed, out, head, stats = c
         lanes = lane_layout.unpack_soa(packed)
-        st, k_soa = _soa_step(lanes, opts)
+        st, fs = _soa_step(lanes, opts)
         # lanes loaded done (invalid start, padding) also need the finish path
         need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
         lanes = _plain_update(lanes, st)
@@ -508,7 +535,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         sub_new, fin, dest, res = jax.lax.cond(
             go, events, no_events, _take_packed(packed, sel_c),
             _take_packed(st_layout.pack_soa(st), sel_c),
-            jnp.moveaxis(k_soa[:, :, sel_c], -1, 0), valid, head)
+            tuple(f[:, sel_c] for f in fs), valid, head)
         out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
                                      res)
         head = head + jnp.sum(fin).astype(jnp.int32)

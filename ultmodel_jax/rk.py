@@ -77,9 +77,11 @@ def _comb(y, dt, coeffs, ks):
 def step(tab: ERK, f, t0, y0, dt, f0, args):
     """One step of size `dt` from `(t0, y0)` with `f0 = f(t0, y0)` (FSAL).
 
-    Returns `(y1, y_error, f1, k)`: `f1 = f(t1, y1)` is the next step's `f0`; `k`
-    (stages, ...) are the stage increments `dt * f_i`, the dense-output data diffrax's
-    `interpolation_cls(t0=, t1=, y0=, y1=, k=)` expects."""
+    Returns `(y1, y_error, f1, fs)`: `f1 = f(t1, y1)` is the next step's `f0`; `fs`
+    is the tuple of the stages' vector-field values `f_i`, from which `increments`
+    makes the dense-output data diffrax's `interpolation_cls(t0=, t1=, y0=, y1=, k=)`
+    expects (left to the caller, so that a batched caller can first select the few
+    lanes that need dense output)."""
     ks = [f0]
     for i, row in enumerate(tab.a):
         # the stage's input is materialised once: otherwise every loop XLA splits the
@@ -91,4 +93,10 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
     # FSAL: the last stage is evaluated at the solution, y1 = y0 + dt sum(b_i k_i)
     y1 = yi
     y_err = dt * sum(e * k for e, k in zip(tab.e, ks, strict=True) if e != 0.0)
-    return y1, y_err, ks[-1], dt * jnp.stack(ks)
+    return y1, y_err, ks[-1], tuple(ks)
+
+
+def increments(fs, dt):
+    """The stage increments `k = dt * f_i`, `(stages, ...)`: diffrax's dense-output
+    data for the stages `fs` of `step`."""
+    return dt * jnp.stack(fs)

@@ -10,12 +10,13 @@ an interruption continues where it stopped; `FILE.nc` appears only when complete
 (atomic rename, attribute `complete = 1`).
 
 Solver: `opts.solver` may be any of diffrax's first-same-as-last explicit RK solvers
-(`engine`); the default is simulate's, Tsit5 at the paper's tolerances. Dopri8 takes
-about 6x fewer steps per hop at rtol 1e-9 and runs a sweep about 2x faster, but there
-its apex states are off by up to 1.3e-6 from a tight reference (Tsit5: 2.6e-8), and
-one knife-edge cell of nine in the test grid changed its steps to fall; at rtol 1e-11,
-where its accuracy matches Tsit5's at 1e-9, it was only about 1.3x faster (README,
-"Solver choice").
+(`engine`); the default (`DEFAULT_OPTS`) is Dopri8 at the paper's tolerances (rtol
+1e-9, atol 1e-10). It takes about 6x fewer steps per hop than Tsit5 and runs the
+benchmark's sweep about 2x faster; with the engine's event polish (`engine`), its last
+apex states on the benchmark's basin map track SciPy's DOP853 at rtol 1e-12 to 4.3e-8
+after 100 steps (Tsit5 at the same tolerances: 1.5e-7; README, "Solver choice").
+`simulate` keeps Tsit5 (there diffrax locates events on the dense interpolant, which
+for Dopri8 is the less accurate choice).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import shutil
 import time
 from collections.abc import Sequence
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -147,12 +149,16 @@ class SweepSpec:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
+# The sweeps' solver: Dopri8 at the paper's tolerances (module docstring).
+DEFAULT_OPTS = SolverOptions(solver=diffrax.Dopri8())
+
+
 def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright",
               state=None, n_steps=100, opts=None, phi_d0=None) -> SweepSpec:
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
-    opts = SolverOptions() if opts is None else opts
+    opts = DEFAULT_OPTS if opts is None else opts
     if not isinstance(opts, SolverOptions):
         raise ValueError(f"opts must be a SolverOptions, got {type(opts).__name__}")
     rk.tableau(opts.solver)  # a clear error for a solver the engine cannot run
@@ -350,7 +356,7 @@ def steps_to_fall(
     Returns `(xarray.Dataset, SweepStats)`. With `out`, results are saved per chunk
     and the run is resumable (see module docstring). `lanes` per device; a chunk is
     `chunk_per_device` cells per device (default `4 * lanes`). `opts`: the solver
-    (default `SolverOptions()`: Tsit5, rtol 1e-9, atol 1e-10)."""
+    (default `DEFAULT_OPTS`: Dopri8, rtol 1e-9, atol 1e-10)."""
     spec = make_spec(axes, params, setpoints, thresholds, start, state, n_steps, opts,
                      phi_d0)
     if not (isinstance(lanes, int) and lanes >= 1):
