@@ -20,9 +20,12 @@ class SolverOptions(eqx.Module):
     """Solver choices (Python values: changing one recompiles).
 
     Defaults are the paper's tolerances, relative 1e-9 and absolute 1e-10, with Tsit5
-    (5th order, 4th-order dense output; at these tolerances it tracks the SciPy DOP853
-    reference to ~3e-8 over five steps, Dopri5 to ~1e-7, Dopri8 to ~3e-6); event times
-    are located by Newton on the dense interpolant to `event_tol` (<= 1e-10 s).
+    (5th order, 4th-order dense output; at these tolerances `simulate` tracks the SciPy
+    DOP853 reference to ~3e-8 over five steps, Dopri5 to ~1e-7, Dopri8 to ~3e-6); event
+    times are located by Newton on the dense interpolant to `event_tol` (<= 1e-10 s).
+    Dopri8 is poor here only because diffrax's Dopri8 interpolant is a degree-6
+    polynomial, far less accurate inside a step than the step itself; the sweep engine
+    polishes each event on a fresh step and defaults to Dopri8 (`sweep.DEFAULT_OPTS`).
     `adjoint` is `diffrax.ForwardMode()` so that `jax.jvp`/`jax.jacfwd` work through
     whole simulations and return maps (reverse mode is not used by this package).
     """
