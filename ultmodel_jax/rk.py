@@ -84,8 +84,11 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
     lanes that need dense output)."""
     ks = [f0]
     for i, row in enumerate(tab.a):
-        # the stage's input is materialised once: otherwise every loop XLA splits the
-        # vector field into recomputes the combination (and reads all earlier stages)
+        # meant to materialise the stage's input once (otherwise every loop XLA splits
+        # the vector field into recomputes the combination); it measured faster with
+        # Tsit5, but XLA:CPU drops the barriers before fusion, and in the compiled
+        # Dopri8 pool some stage combinations are still fused into (and recomputed
+        # in) the kernels that read them (profiled 2026-12-15)
         yi = jax.lax.optimization_barrier(_comb(y0, dt, row, ks))
         # a barrier per stage: without it XLA:CPU fuses a stage into each of the later
         # stages that read it and evaluates the vector field again there
