@@ -262,8 +262,8 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
     transition, restart the solver. Returns the lane and whether its run finished."""
     hs = L.hs
     args = _args(hs, L.params, L.setpoints, L.thresholds)
-    interp = rk.tableau(opts.solver).interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x,
-                                                   y1=st["y1"], k=st["k"])
+    tab = rk.tableau(opts.solver)
+    interp = tab.interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x, y1=st["y1"], k=st["k"])
     trig = st["trig"]
 
     def g(t, _):
@@ -275,8 +275,8 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
                          st["t_guess"], options=dict(lower=st["t0"], upper=st["t1"]),
                          throw=False, max_steps=64)
     t_ev = jnp.clip(sol.value, st["t0"], st["t1"])
-    t_ev, x_ev = _polish_event(rk.tableau(opts.solver), st["t0"], hs.x, L.f0, args,
-                               t_ev, st["idx"], st["t1"])
+    t_ev, x_ev = _polish_event(tab, st["t0"], hs.x, L.f0, args, t_ev, st["idx"],
+                               st["t1"])
     event = jnp.where(trig, st["idx"], ev.EV_NONE)
     t_tr = jnp.where(trig, t_ev, st["t1"])
     x_tr = jnp.where(trig, x_ev, st["y1"])
