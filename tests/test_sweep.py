@@ -1,11 +1,12 @@
 """Steps-to-fall sweeps: the lane-refill engine against `simulate`, batch independence,
 resume after interruption, bad grids, multiple devices and processes.
 
-References: `simulate` (diffrax diffeqsolve per segment) cell by cell, with Tsit5
-(simulate's default) for the sweeps' default Dopri8, and with the same solver for
-Tsit5 and Dopri5: same steps to fall and result codes,
-last apex state within 1e-6 (both at rtol 1e-9; the engine keeps the step size across a
-transition where diffeqsolve re-selects it, so they are not bitwise equal).
+References: `simulate` (diffrax diffeqsolve per segment) cell by cell, with the same
+solver (Tsit5 and Dopri5; for the sweeps' default Dopri8 steps and codes only, its
+states against SciPy's DOP853 at rtol 1e-12, within 1e-7): same steps to fall and
+result codes, last apex state within 1e-6 (both at rtol 1e-9; the engine keeps the
+step size across a transition where diffeqsolve re-selects it, so they are not bitwise
+equal).
 
 Batch independence: a cell alone, in batches with other lane counts and chunk sizes,
 or on two devices gives exactly the same steps to fall and result code, and states
@@ -39,27 +40,33 @@ def small():
     return ds, stats
 
 
+def _grid_starts(ds):
+    """`(i, j, x0)` for every cell of a sweep over `AXES` from `MULTI_STEP_START`."""
+    for i, dy in enumerate(ds.d_y_c.values):
+        for j, dth in enumerate(ds.d_thetad.values):
+            x0 = MULTI_STEP_START.copy()
+            x0[1] += dy
+            x0[9] += dth
+            yield i, j, x0
+
+
 def _check_against_simulate(ds, opts, states=True):
     """`ds` (run with `opts`) against `simulate` with the same solver, cell by cell:
     steps to fall, result codes and (`states`) the last apex state."""
     assert ds.steps_to_fall.dims == ("d_y_c", "d_thetad")
     assert int(ds.steps_to_fall.max()) >= 3  # several steps really happen
     assert ds.attrs["solver_solver"] == type(opts.solver).__name__
-    for i, dy in enumerate(ds.d_y_c.values):
-        for j, dth in enumerate(ds.d_thetad.values):
-            x0 = MULTI_STEP_START.copy()
-            x0[1] += dy
-            x0[9] += dth
-            sim = u.simulate(x0, P, S, n_steps=10, opts=opts)
-            assert int(ds.steps_to_fall[i, j]) == int(sim.steps_completed)
-            assert int(ds.result[i, j]) == int(sim.result)
-            k = int(sim.steps_completed) - (int(sim.result) == Result.COMPLETED)
-            valid = np.asarray(sim.apex.valid)
-            if valid.any() and states:
-                last = np.flatnonzero(valid)[-1]
-                np.testing.assert_allclose(ds.apex_state[i, j].values,
-                                           np.asarray(sim.apex.state[last]), atol=1e-6)
-            assert k >= 0
+    for i, j, x0 in _grid_starts(ds):
+        sim = u.simulate(x0, P, S, n_steps=10, opts=opts)
+        assert int(ds.steps_to_fall[i, j]) == int(sim.steps_completed)
+        assert int(ds.result[i, j]) == int(sim.result)
+        k = int(sim.steps_completed) - (int(sim.result) == Result.COMPLETED)
+        valid = np.asarray(sim.apex.valid)
+        if valid.any() and states:
+            last = np.flatnonzero(valid)[-1]
+            np.testing.assert_allclose(ds.apex_state[i, j].values,
+                                       np.asarray(sim.apex.state[last]), atol=1e-6)
+        assert k >= 0
 
 
 @pytest.mark.parametrize("solver", [diffrax.Tsit5(), diffrax.Dopri5()])
@@ -86,18 +93,14 @@ def test_default_sweep_tracks_the_scipy_reference_and_simulate(small):
     assert 0 < stats.lane_efficiency <= 1
     rp = RefParams(c=3800.0, xd_c_des=2.5, l0_des=0.05)
     worst = 0.0
-    for i, dy in enumerate(ds.d_y_c.values):
-        for j, dth in enumerate(ds.d_thetad.values):
-            x0 = MULTI_STEP_START.copy()
-            x0[1] += dy
-            x0[9] += dth
-            events, res = simulate_ref(x0, rp, 10, rtol=1e-12, atol=1e-13)
-            n_td = sum(e[0] == "touchdown" for e in events)
-            assert int(ds.steps_to_fall[i, j]) == max(n_td - 1, 0)
-            apex = [e[2] for e in events if e[0] == "apex"]
-            if apex:
-                worst = max(worst, float(np.max(np.abs(ds.apex_state[i, j].values
-                                                       - apex[-1]))))
+    for i, j, x0 in _grid_starts(ds):
+        events, res = simulate_ref(x0, rp, 10, rtol=1e-12, atol=1e-13)
+        n_td = sum(e[0] == "touchdown" for e in events)
+        assert int(ds.steps_to_fall[i, j]) == max(n_td - 1, 0)
+        apex = [e[2] for e in events if e[0] == "apex"]
+        if apex:
+            worst = max(worst, float(np.max(np.abs(ds.apex_state[i, j].values
+                                                   - apex[-1]))))
     assert worst < 1e-7, worst
     _check_against_simulate(ds, DEFAULT_OPTS, states=False)
 

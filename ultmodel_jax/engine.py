@@ -487,11 +487,11 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
     # The event path gets the gathered lanes packed and unpacks them itself: unpacked
     # outside the `cond`, their ~55 leaves would cost a small kernel each, every
     # iteration, also when no event is handled.
-    def events(sub_packed, st_packed, k, valid, head):
+    def events(sub_packed, st_packed, fs, valid, head):
         sub = lane_layout.unpack(sub_packed)
         sub_st = st_layout.unpack(st_packed)
         # the stage increments of the selected lanes only, `(lanes, stages, 10)`
-        k = rk.increments(k, sub_st["t1"] - sub_st["t0"])
+        k = rk.increments(fs, sub_st["t1"] - sub_st["t0"])
         sub_st["k"], sub_st["valid"] = jnp.moveaxis(k, -1, 0), valid
         sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
             sub, sub_st)
@@ -510,7 +510,7 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
             fresh, sub_new)
         return lane_layout.pack(sub_new), fin, jnp.where(fin, sub.cell, n), res
 
-    def no_events(sub_packed, st_packed, k, valid, head):
+    def no_events(sub_packed, st_packed, fs, valid, head):
         fin = jnp.zeros_like(valid)
         res = jax.tree_util.tree_map(lambda o: jnp.zeros((E,) + o.shape[1:], o.dtype), out0)
         return sub_packed, fin, jnp.full((E,), n, jnp.int32), res
