@@ -48,6 +48,9 @@ def main(argv=None):
             ap.error(f"configuration {c!r}: {e}")
 
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
+
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
     import numpy as np
     from benchmark import GUESS
     from reference_model import RefParams, simulate_ref

@@ -60,6 +60,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
+
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
     import jax
     import numpy as np
 
@@ -122,6 +125,8 @@ def main(argv=None):
         "jit_s": d["jit_s"],
         "run_s": d["run_s"],
         "lane_efficiency": d["lane_efficiency"],
+        "programs_loaded": d["programs_loaded"],
+        "programs_compiled": d["programs_compiled"],
         "survivor_fraction": survivors,
         "mean_steps_to_fall": float(sf.mean()),
         "steps_histogram_deciles": np.percentile(sf, [10, 50, 90]).tolist(),

@@ -56,6 +56,9 @@ def main():
     from ultmodel_jax.figures import STABLE_GUESS, STABLE_PARAMS, STABLE_SETPOINT
 
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
+
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
     p = u.Params(**STABLE_PARAMS)
     xd_start, l0_start = STABLE_SETPOINT
     fp = newton_fixed_point(np.array(STABLE_GUESS), p, u.Setpoints(xd_start, l0_start))

@@ -5,7 +5,7 @@ Thin over `ultmodel sweep` / `ultmodel plot-sweep`: same options, e.g.
     python sweeps/steps_to_fall.py --xd-des 2:7:26 --l0-des 0:0.2:21 --out sweep.nc
     python sweeps/steps_to_fall.py --out sweep.nc --png sweep.png
 
-Rerunning the same command after an interruption resumes from the finished chunks.
+Rerunning the same command after an interruption resumes from the saved cells.
 """
 
 import sys

@@ -55,7 +55,7 @@ def test_screen_cells_equal_simulate_and_survivors_have_cycles():
     box = {n: (v * 0.98, v * 1.02, "linear") for n, v in TUNED.items()}
     speeds = (0.85, 1.0)
     res = sc.screen_gains(u.Params(), S, box=box, n_samples=3, start_speeds=speeds,
-                          n_steps=20, seed=1)
+                          n_steps=20, seed=1, lanes=4)
     assert res.steps.shape == (3, 2) and res.start_speeds == (0.85 * 5.0, 5.0)
     for i in range(3):
         p = u.Params(**res.gains(i))

@@ -23,7 +23,7 @@ import sys
 import diffrax
 import numpy as np
 import pytest
-from conftest import MULTI_STEP_START
+from conftest import MULTI_STEP_START, strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax.results import Result
@@ -118,47 +118,99 @@ def _same_cells(a, b):
         np.testing.assert_allclose(a[name].values, b[name].values, rtol=0, atol=1e-10)
 
 
+def _identical(a, b):
+    for name in ("steps_to_fall", "result", "apex_state", "apex_phi_d", "t_end"):
+        np.testing.assert_array_equal(a[name].values, b[name].values)
+
+
 def test_cell_alone_equals_cell_in_batch(small):
+    # one compiled program (the lane count): a cell gives the same bits alone, in any
+    # order of the queue and whatever lane it runs in; another lane count is another
+    # program, equal to 1e-10
     ds, _ = small
     dy, dth = float(ds.d_y_c[2]), float(ds.d_thetad[0])
     alone, _ = steps_to_fall({"d_y_c": [dy], "d_thetad": [dth]}, P, S, **KW)
-    _same_cells(alone, ds.isel(d_y_c=[2], d_thetad=[0]))
-    for lanes, chunk in [(3, 5), (2, 9)]:
-        big, _ = steps_to_fall(AXES, P, S, state=MULTI_STEP_START, n_steps=10,
-                               lanes=lanes, chunk_per_device=chunk)
-        _same_cells(ds, big)
+    _identical(alone, ds.isel(d_y_c=[2], d_thetad=[0]))
+    sub, _ = steps_to_fall({"d_y_c": [0.0, 0.02],
+                            "d_thetad": "-0.2:0.2:3"}, P, S, **KW)
+    _identical(sub, ds.isel(d_y_c=[1, 2]))
+    other, _ = steps_to_fall(AXES, P, S, state=MULTI_STEP_START, n_steps=10, lanes=2)
+    _same_cells(ds, other)
     again, _ = steps_to_fall(AXES, P, S, **KW)
-    for name in ("steps_to_fall", "result", "apex_state", "t_end"):  # deterministic
-        np.testing.assert_array_equal(ds[name].values, again[name].values)
+    _identical(ds, again)
+
+
+def test_another_grid_and_other_values_do_not_recompile(small):
+    # the engine's programs depend on the lane count and the solver, not on the grid's
+    # shape, its cell count, n_steps or any parameter value
+    from ultmodel_jax import sweep
+
+    before = dict(sweep.TRACES)
+    ds, stats = steps_to_fall({"xd_c_des": "2.4:2.6:3", "K": "0.1,0.15", "d_y_c": [0.01]},
+                              u.Params(c=3500.0), S, state=MULTI_STEP_START, n_steps=4,
+                              lanes=4)
+    assert sweep.TRACES == before
+    assert stats.programs_compiled == 0 and stats.jit_s < 5.0
+    assert ds.steps_to_fall.shape == (3, 2, 1) and int(ds.steps_to_fall.max()) <= 4
+
+
+class _StopAfterFirstResults:
+    """A `stop` for `steps_to_fall` that is set once the first runs have finished (the
+    device threads check it before each call)."""
+
+    def __init__(self, parts):
+        self.parts = parts
+        self.flag = False
+
+    def is_set(self):
+        if not self.flag and os.path.isdir(self.parts):
+            self.flag = any(n.startswith("part_") for n in os.listdir(self.parts))
+        return self.flag
+
+    def set(self):
+        self.flag = True
+
+
+# a grid that runs for a few seconds after compilation, so that the interruption lands
+# while it runs
+BIG_AXES = {"d_y_c": "-0.02:0.02:15", "d_thetad": "-0.2:0.2:15"}
+
+
+def _interrupted(out):
+    from ultmodel_jax.sweep import SweepInterrupted
+
+    with pytest.raises(SweepInterrupted) as info:
+        steps_to_fall(BIG_AXES, P, S, out=out, stop=_StopAfterFirstResults(out + ".parts"),
+                      save_every=1e-3, **{**KW, "chunk_per_device": 1})
+    return info.value
 
 
 def test_resume_after_interruption_gives_identical_file(tmp_path):
     ref = str(tmp_path / "ref.nc")
     out = str(tmp_path / "run.nc")
-    steps_to_fall(AXES, P, S, out=ref, **KW)
-    with pytest.raises(KeyboardInterrupt):
-        steps_to_fall(AXES, P, S, out=out, _stop_after_chunks=1, **KW)
+    steps_to_fall(BIG_AXES, P, S, out=ref, **KW)
+    err = _interrupted(out)
+    assert 0 < err.saved < 225 and err.total == 225 and err.parts == out + ".parts"
     assert not os.path.exists(out)  # a partial run leaves no output file
     assert os.path.isdir(out + ".parts")
     with pytest.raises(ValueError, match="not complete"):
         open_sweep(out)
-    _, stats = steps_to_fall(AXES, P, S, out=out, **KW)
-    assert stats.chunks_resumed == 1 and stats.chunks_run >= 1
+    _, stats = steps_to_fall(BIG_AXES, P, S, out=out, **KW)
+    assert stats.cells_resumed == err.saved and stats.cells == 225 - err.saved
     assert not os.path.exists(out + ".parts")
     with open(ref, "rb") as f1, open(out, "rb") as f2:
         assert f1.read() == f2.read()
     ds = open_sweep(out)
     assert ds.attrs["complete"] == 1 and ds.attrs["param_c"] == 3800.0
     assert "solver_rtol" in ds.attrs and "version_jax" in ds.attrs
-    assert list(ds.d_y_c.values) == [-0.02, 0.0, 0.02]
+    assert ds.d_y_c.values[0] == -0.02 and ds.d_y_c.size == 15
 
 
 def test_resume_refuses_a_different_sweep(tmp_path):
     out = str(tmp_path / "run.nc")
-    with pytest.raises(KeyboardInterrupt):
-        steps_to_fall(AXES, P, S, out=out, _stop_after_chunks=1, **KW)
+    _interrupted(out)
     with pytest.raises(ValueError, match="different sweep"):
-        steps_to_fall(AXES, u.Params(c=3000.0), S, out=out, **KW)
+        steps_to_fall(BIG_AXES, u.Params(c=3000.0), S, out=out, **KW)
 
 
 @pytest.mark.parametrize("name,spec,words", [
@@ -296,3 +348,54 @@ def test_put_packed_writes_the_selected_lanes_only():
     np.testing.assert_array_equal(np.asarray(out["f"]), want_m)
     np.testing.assert_array_equal(np.asarray(out["i"]), want_k)
     assert out["i"].dtype == jnp.int32
+
+
+SIGNAL_ARGS = ["--xd-des", "2.5", "--l0-des", "0.05", "--set", "c=3800",
+               "--axis", "d_y_c=-0.02:0.02:15", "--axis", "d_thetad=-0.2:0.2:15",
+               "--state", "[" + ", ".join(repr(float(v)) for v in MULTI_STEP_START) + "]",
+               "--steps", "10", "--lanes", "4", "--chunk", "1", "--save-every", "0.001",
+               "--no-progress"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_interrupted_cli_sweep_resumes_to_an_identical_file(tmp_path, sig):
+    # a grid far smaller than the old chunk (4096 cells): progress is saved as cells
+    # finish; the signal lands at a random point after the first save; the same
+    # command then finishes the file, byte for byte the uninterrupted one
+    import signal
+    import time
+
+    ref = str(tmp_path / "ref.nc")
+    p = _cli(SIGNAL_ARGS + ["--out", ref], {})
+    assert p.wait(timeout=600) == 0, p.stdout.read()
+    out = str(tmp_path / "run.nc")
+    p = _cli(SIGNAL_ARGS + ["--out", out], {})
+    parts = out + ".parts"
+    t0 = time.monotonic()
+    while not (os.path.isdir(parts) and any(n.startswith("part_")
+                                            for n in os.listdir(parts))):
+        assert p.poll() is None, p.stdout.read()
+        assert time.monotonic() - t0 < 600
+        time.sleep(0.005)
+    time.sleep(np.random.default_rng(sig == "SIGINT").uniform(0.0, 0.5))
+    p.send_signal(getattr(signal, sig))
+    t_sig = time.monotonic()
+    rc = p.wait(timeout=60)
+    text = p.stdout.read()
+    if rc == 0:
+        pytest.fail(f"the sweep finished before the signal; enlarge the grid\n{text}")
+    if sig == "SIGINT":
+        assert rc == 130, text
+        assert time.monotonic() - t_sig < 5.0
+        assert "cells are saved in" in text and "The same command resumes" in text
+        assert "Traceback" not in text
+    else:
+        assert rc == -signal.SIGKILL
+    assert not os.path.exists(out)
+    p = _cli(SIGNAL_ARGS + ["--out", out, "--json"], {})
+    assert p.wait(timeout=600) == 0
+    info = strict_json(p.stdout.read().strip().splitlines()[-1])
+    assert 0 < info["stats"]["cells_resumed"] < 225
+    with open(ref, "rb") as f1, open(out, "rb") as f2:
+        assert f1.read() == f2.read()

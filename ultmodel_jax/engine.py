@@ -115,8 +115,9 @@ def _rms_norm(x):
     return jnp.sqrt(acc / x.shape[0])
 
 
-def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
-    """A lane loaded with cell `i` (`cell = -1`, idle, if `i` is out of range)."""
+def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
+    """A lane loaded with cell `i` (`cell = -1`, idle, if `i` is out of range, or not
+    below `n_valid`, which may be traced)."""
     n = cells.x0.shape[0]
     j = jnp.clip(i, 0, n - 1)
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[j], tree)  # noqa: E731
@@ -131,7 +132,7 @@ def _init_lane(cells: Cells, i, opts: SolverOptions) -> Lane:
     _, pid_state = _prescaled_pid().init(_TERM, 0.0, th.t_phase_max, x0, dt0, args,
                                          opts.solver.func,
                                          rk.tableau(opts.solver).error_order)
-    in_range = (i >= 0) & (i < n)
+    in_range = (i >= 0) & (i < (n if n_valid is None else n_valid))
     return Lane(
         hs=hs,
         n_td=jnp.asarray(0, jnp.int32),
@@ -337,7 +338,7 @@ class PoolStats(eqx.Module):
     deferred: jnp.ndarray  # lane-iterations spent waiting for the event path
 
 
-def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
+def run_pool(cells: Cells, n_steps, n_lanes: int, opts: SolverOptions,
              event_slots: int | None = None, event_batch: int | None = None):
     """Run every cell of `cells` (leading axis) with `n_lanes` lanes and lane refill.
 
@@ -347,10 +348,89 @@ def run_pool(cells: Cells, n_steps: int, n_lanes: int, opts: SolverOptions,
     `event_slots` of them get event handling at once. Waiting never changes a lane's
     arithmetic, only when its event is handled; a waiting lane
     re-evaluates its (identical) step, and those lane-steps count as idle.
-    Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX; traced with
+    Returns `(CellResult with a leading cell axis, PoolStats)`. Pure JAX: one
+    `pool_advance` over all cells as one queue (`n_steps` may be traced)."""
+    n = cells.x0.shape[0]
+    pool = pool_init(cells, n_lanes, opts, event_slots, event_batch)
+    queue = Queue(cells, jnp.arange(n, dtype=jnp.int32), jnp.asarray(n, jnp.int32),
+                  jnp.asarray(False))
+    pool, fin = pool_advance(pool, queue, n_steps, jnp.iinfo(jnp.int32).max, opts,
+                             event_slots, event_batch)
+    dest = jnp.where(fin.ids >= 0, fin.ids, n)  # (a negative index would wrap)
+    out = jax.tree_util.tree_map(
+        lambda r: jnp.zeros((n,) + r.shape[1:], r.dtype).at[dest].set(r, mode="drop"),
+        fin.result)
+    return out, pool.stats
+
+
+class Queue(eqx.Module):
+    """Cells waiting for a lane: `cells` (a leading axis of a fixed size `Q`), of which
+    the first `n` are real, with their ids `ids` (`(Q,)` int32, reported with their
+    results); `more`: the host has more cells after these, so that `pool_advance`
+    returns as soon as this queue is used up (to be refilled) instead of running its
+    lanes dry."""
+
+    cells: Cells
+    ids: jnp.ndarray
+    n: jnp.ndarray
+    more: jnp.ndarray
+
+
+class Finished(eqx.Module):
+    """The runs that finished during one `pool_advance`: `result` (a leading axis of a
+    fixed size, lanes + queue size), `ids` of those cells (-1: unused), `n` of them, and
+    `taken`, how many cells of the queue were loaded into lanes."""
+
+    ids: jnp.ndarray
+    result: CellResult
+    n: jnp.ndarray
+    taken: jnp.ndarray
+    in_flight: jnp.ndarray  # lanes still holding a run
+
+
+class Pool(eqx.Module):
+    """A lane pool between calls of `pool_advance`: its lanes, packed (`_Packed`), and
+    its counters since `pool_init`."""
+
+    packed: dict
+    stats: PoolStats
+
+
+def _layouts(cells: Cells, n_lanes: int, opts: SolverOptions):
+    lanes = jax.eval_shape(lambda c: jax.vmap(lambda i: _init_lane(c, i, opts))(
+        jnp.arange(n_lanes, dtype=jnp.int32)), cells)
+    lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
+    st_layout = _Packed(jax.eval_shape(
+        lambda L: _soa_step(lane_layout.unpack_soa(lane_layout.pack(L)), opts)[0], lanes),
+        lane_axis=-1)
+    return lane_layout, st_layout
+
+
+def pool_init(cells: Cells, n_lanes: int, opts: SolverOptions, event_slots=None,
+              event_batch=None) -> Pool:
+    """A pool of `n_lanes` idle lanes for cells shaped like `cells`."""
+    lane_layout, _ = _layouts(cells, n_lanes, opts)
+    with dyn.vectorised_trig():
+        lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
+            jnp.full((n_lanes,), -1, jnp.int32))
+    zero = jnp.asarray(0, jnp.int64)
+    return Pool(lane_layout.pack(lanes), PoolStats(zero, zero, zero, zero))
+
+
+def pool_advance(pool: Pool, queue: Queue, n_steps, max_iterations, opts: SolverOptions,
+                 event_slots=None, event_batch=None):
+    """Advance the pool's runs: idle lanes take cells of `queue` in order, and lanes
+    whose run finished take the next; stops when every lane is idle and the queue is
+    used up, when the queue is used up and `queue.more`, or after `max_iterations`
+    solver iterations (a traced count: the program does not depend on it). Runs in
+    flight stay in the returned pool, unchanged, for the next call. Returns
+    `(pool, Finished)`. `n_steps` (steps per run) may be traced. A run's arithmetic
+    does not depend on its lane, on when its events are handled, or on where the calls
+    stop: the same cell gives the same bits (`tests/test_sweep.py`). Traced with
     `dynamics.vectorised_trig`."""
     with dyn.vectorised_trig():
-        return _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch)
+        return _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots,
+                             event_batch)
 
 
 def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
@@ -461,33 +541,44 @@ def _put_packed(packed, idx, sub):
     return {g: jnp.where(hit[None, :], sub[g][:, slot], m) for g, m in packed.items()}
 
 
-def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
-    n = cells.x0.shape[0]
+def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event_batch):
+    cells = queue.cells
+    qn, ids = queue.n, queue.ids
+    n_steps = jnp.asarray(n_steps, jnp.int32)
+    n_lanes = next(iter(pool.packed.values())).shape[1]
+    Q = cells.x0.shape[0]
+    F = n_lanes + Q  # at most the runs in flight and the whole queue finish
     E, B = default_event_slots(n_lanes, opts, event_slots, event_batch)
-    lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
-        jnp.arange(n_lanes, dtype=jnp.int32))
-    lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
-    st_layout = _Packed(jax.eval_shape(
-        lambda P: _soa_step(lane_layout.unpack_soa(P), opts)[0], lane_layout.pack(lanes)),
-        lane_axis=-1)
-    out0 = CellResult(
-        steps=jnp.zeros((n,), jnp.int32),
-        result=jnp.full((n,), Result.NOT_RUN, jnp.int32),
-        apex_x=jnp.full((n, 10), jnp.nan),
-        apex_phi_d=jnp.full((n,), jnp.nan),
-        t_end=jnp.full((n,), jnp.nan),
-    )
-    head0 = jnp.asarray(min(n_lanes, n), jnp.int32)
-    zero = jnp.asarray(0, jnp.int64)
-    stats0 = PoolStats(zero, zero, zero, zero)
+    lane_layout, st_layout = _layouts(cells, n_lanes, opts)
+
+    def load(i):
+        """Lane for queue entry `i` (idle if out of the queue), with its cell id."""
+        L = _init_lane(cells, i, opts, qn)
+        return eqx.tree_at(lambda l: l.cell, L, jnp.where(L.cell >= 0, ids[L.cell], -1))
+
+    # idle lanes take the first cells of the queue
+    lanes = lane_layout.unpack(pool.packed)
+    idle = lanes.cell < 0
+    rank = jnp.cumsum(idle.astype(jnp.int32)) - 1
+    fresh = jax.vmap(load)(jnp.where(idle, rank, -1))
+    lanes = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(idle.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+        fresh, lanes)
+    head0 = jnp.minimum(jnp.sum(idle).astype(jnp.int32), qn)
+    res0 = jax.eval_shape(_result_of, jax.tree_util.tree_map(lambda a: a[0], lanes))
+    out0 = jax.tree_util.tree_map(lambda r: jnp.zeros((F,) + r.shape, r.dtype), res0)
+    fin_ids0 = jnp.full((F,), -1, jnp.int32)
+    zero = jnp.asarray(0, jnp.int32)
 
     def cond(c):
-        return jnp.any(lane_layout.unpack(c[0]).cell >= 0)
+        packed, _, _, n_fin, head, _, it = c
+        active = jnp.any(lane_layout.unpack(packed).cell >= 0) | (head < qn)
+        return active & (it < max_iterations) & ~(queue.more & (head >= qn))
 
     # The event path gets the gathered lanes packed and unpacks them itself: unpacked
     # outside the `cond`, their ~55 leaves would cost a small kernel each, every
     # iteration, also when no event is handled.
-    def events(sub_packed, st_packed, fs, valid, head):
+    def events(sub_packed, st_packed, fs, valid, head, n_fin):
         sub = lane_layout.unpack(sub_packed)
         sub_st = st_layout.unpack(st_packed)
         # the stage increments of the selected lanes only, `(lanes, stages, 10)`
@@ -503,20 +594,22 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         fin = (fin | was_done) & valid & (sub.cell >= 0)
         res = jax.vmap(_result_of)(sub_new)
         rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
-        new_idx = jnp.where(fin, head + rank, -1)
-        fresh = jax.vmap(lambda i: _init_lane(cells, i, opts))(new_idx)
+        fresh = jax.vmap(load)(jnp.where(fin, head + rank, -1))
         sub_new = jax.tree_util.tree_map(
             lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
             fresh, sub_new)
-        return lane_layout.pack(sub_new), fin, jnp.where(fin, sub.cell, n), res
+        dest = jnp.where(fin, n_fin + rank, F)
+        return lane_layout.pack(sub_new), fin, dest, jnp.where(fin, sub.cell, -1), res
 
-    def no_events(sub_packed, st_packed, fs, valid, head):
+    def no_events(sub_packed, st_packed, fs, valid, head, n_fin):
         fin = jnp.zeros_like(valid)
-        res = jax.tree_util.tree_map(lambda o: jnp.zeros((E,) + o.shape[1:], o.dtype), out0)
-        return sub_packed, fin, jnp.full((E,), n, jnp.int32), res
+        res = jax.tree_util.tree_map(lambda o: jnp.zeros((E,) + o.shape[1:], o.dtype),
+                                     out0)
+        return (sub_packed, fin, jnp.full((E,), F, jnp.int32),
+                jnp.full((E,), -1, jnp.int32), res)
 
     def body(c):
-        packed, out, head, stats = c
+        packed, out, fin_ids, n_fin, head, stats, it = c
         lanes = lane_layout.unpack_soa(packed)
         st, fs = _soa_step(lanes, opts)
         # lanes loaded done (invalid start, padding) also need the finish path
@@ -532,13 +625,16 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
         sel_c = jnp.minimum(sel, n_lanes - 1)
         # the other fields are unchanged: their matrices are carried as they are
         packed = {**packed, **lane_layout.pack_soa(lanes, lane_layout.moving_groups())}
-        sub_new, fin, dest, res = jax.lax.cond(
+        sub_new, fin, dest, fid, res = jax.lax.cond(
             go, events, no_events, _take_packed(packed, sel_c),
             _take_packed(st_layout.pack_soa(st), sel_c),
-            tuple(f[:, sel_c] for f in fs), valid, head)
+            tuple(f[:, sel_c] for f in fs), valid, head, n_fin)
         out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
                                      res)
-        head = head + jnp.sum(fin).astype(jnp.int32)
+        fin_ids = fin_ids.at[dest].set(fid, mode="drop")
+        n_done = jnp.sum(fin).astype(jnp.int32)
+        n_fin = n_fin + n_done
+        head = jnp.minimum(head + n_done, qn)
         packed = _put_packed(packed, jnp.where(valid & go, sel, n_lanes), sub_new)
         handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
@@ -547,8 +643,10 @@ def _run_pool(cells, n_steps, n_lanes, opts, event_slots, event_batch):
             stats.accepted_steps + jnp.sum(st["running"] & st["keep"] & ~st["need"])
             + handled,
             stats.deferred + jnp.where(go, jnp.maximum(n_need - E, 0), n_need))
-        return packed, out, head, stats
+        return packed, out, fin_ids, n_fin, head, stats, it + 1
 
-    _, out, _, stats = jax.lax.while_loop(cond, body, (lane_layout.pack(lanes), out0,
-                                                       head0, stats0))
-    return out, stats
+    packed, out, fin_ids, n_fin, head, stats, _ = jax.lax.while_loop(
+        cond, body, (lane_layout.pack(lanes), out0, fin_ids0, zero, head0, pool.stats,
+                     zero))
+    in_flight = jnp.sum(lane_layout.unpack(packed).cell >= 0).astype(jnp.int32)
+    return Pool(packed, stats), Finished(fin_ids, out, n_fin, head, in_flight)

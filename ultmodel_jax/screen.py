@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
 from collections.abc import Sequence
 
 import jax
@@ -161,9 +163,9 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
     """Screen `n_samples` gain sets of `box` (default `DEFAULT_BOX` restricted to
     `names`, default all of it) at the set-points, `len(start_speeds)` upright starts
     each (at those fractions of `xd_c_des`), `n_steps` steps. The other parameters
-    stay at `params`. Runs on every local device, in chunks of `4 * lanes` cells per
-    device."""
-    from .sweep import SweepStats, _Runner
+    stay at `params`. Runs on every local device, `lanes` lanes each (the compiled
+    program depends on the lane count and the solver only)."""
+    from .sweep import PoolRunner, SweepStats
 
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
@@ -206,9 +208,7 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
         phi = jax.vmap(default_phi_d)(x0, p, s)
         return Cells(p, s, th, x0, phi, jnp.ones((m,), bool))
 
-    nd = len(jax.local_devices() if devices is None else devices)
-    per_dev = min(4 * lanes, -(-n_cells // nd))
-    runner = _Runner(n_steps, opts, max(2, min(lanes, per_dev)), per_dev, devices)
+    runner = PoolRunner(opts, max(2, int(lanes)), devices=devices)
     stats = SweepStats(devices=runner.nd)
     steps = np.zeros(n_cells, np.int32)
     result = np.zeros(n_cells, np.int32)
@@ -219,15 +219,26 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_cells, unit="cell", desc="gain screen")
-    for a in range(0, n_cells, runner.chunk):
-        idx = np.arange(a, min(a + runner.chunk, n_cells))
-        res = runner.run(build, idx, stats)
-        steps[idx], result[idx] = res["steps"], res["result"]
-        apex_x[idx], apex_phi[idx] = res["apex_x"], res["apex_phi_d"]
-        if bar is not None:
-            bar.update(len(idx))
-            won = np.flatnonzero(result[:idx[-1] + 1] == Result.COMPLETED) // n_starts
+    lock = threading.Lock()
+    new = [0]
+
+    def report(ids, res):
+        with lock:
+            steps[ids], result[ids] = res["steps"], res["result"]
+            apex_x[ids], apex_phi[ids] = res["apex_x"], res["apex_phi_d"]
+            new[0] += len(ids)
+
+    def tick():
+        if bar is not None and new[0]:
+            with lock:
+                k, new[0] = new[0], 0
+                won = np.flatnonzero(result == Result.COMPLETED) // n_starts
+            bar.update(k)
             bar.set_postfix(surviving_sets=len(np.unique(won)))
+
+    t = time.perf_counter()
+    runner.drive(build, np.arange(n_cells), n_steps, report, stats, tick=tick)
+    stats.run_s = time.perf_counter() - t - stats.jit_s
     if bar is not None:
         bar.close()
     shape = (int(n_samples), n_starts)
@@ -272,7 +283,8 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                     n_samples: int = 12000, box: dict | None = None, seed: int = 0,
                     candidates: int = 5, check_steps: int = 100,
                     perturbation: float = 0.075, target_radius: float = 0.9,
-                    progress: bool = False, tune_progress=None, **tune_kw):
+                    progress: bool = False, tune_progress=None, lanes: int = 512,
+                    **tune_kw):
     """Screen the gains (`screen_gains` over `box`, default `DEFAULT_BOX` for the
     screenable names in `gains`), find the survivors' cycles (`screen_cycles`), rank
     them (stable first, then the smallest speed error), and tune `gains` by gradient
@@ -299,7 +311,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     if box is None:
         box = {n: DEFAULT_BOX[n] for n in names}
     sc = screen_gains(params, setpoints, thresholds, box=box, n_samples=n_samples,
-                      seed=seed, progress=progress)
+                      seed=seed, progress=progress, lanes=lanes)
     cands = screen_cycles(sc, params, setpoints, thresholds)
     xd = float(setpoints.xd_c_des)
     cands.sort(key=lambda c: max(c.cycle.spectral_radius, target_radius)

@@ -1,0 +1,93 @@
+"""The compilation caches (`ultmodel_jax.compile_cache`): where they live, that the
+engine's serialized programs load back and run, that a broken entry is compiled anew,
+and that they can be turned off (option and environment variable). The sweep engine's
+no-recompilation property is tested in `test_sweep.py`."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ultmodel_jax as u
+from ultmodel_jax import compile_cache as cc
+from ultmodel_jax.cli import main
+
+
+@pytest.fixture
+def restore_cache():
+    yield
+    cc.configure(os.environ["ULTMODEL_CACHE_DIR"])  # the test session's cache
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv("ULTMODEL_CACHE_DIR")
+    monkeypatch.delenv("ULTMODEL_NO_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cc.default_dir() == str(tmp_path / "xdg" / "ultmodel_jax")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cc.default_dir() == str(tmp_path / "home" / ".cache" / "ultmodel_jax")
+    monkeypatch.setenv("ULTMODEL_CACHE_DIR", str(tmp_path / "mine"))
+    assert cc.default_dir() == str(tmp_path / "mine")
+    for off in ("1", "true", "yes"):
+        monkeypatch.setenv("ULTMODEL_NO_CACHE", off)
+        assert cc.default_dir() is None
+    monkeypatch.setenv("ULTMODEL_NO_CACHE", "0")
+    assert cc.default_dir() == str(tmp_path / "mine")
+
+
+def _program():
+    # a function of an equinox module (treedefs of modules do not pickle: the cache
+    # stores example trees instead)
+    return jax.jit(lambda p, x: {"y": p.c * jnp.sin(x), "p": p})
+
+
+def test_programs_load_back_run_and_survive_a_broken_entry(tmp_path, restore_cache):
+    cc.configure(str(tmp_path))
+    dev = jax.devices()[0]
+    args = (jax.device_put(u.Params(c=3.0), dev), jax.device_put(jnp.arange(4.0), dev))
+    first, loaded = cc.compile_program("test", _program(), args, dev, {"k": 1})
+    assert not loaded
+    files = os.listdir(tmp_path / "programs")
+    assert len(files) == 1 and files[0].endswith(".pkl")
+    again, loaded = cc.compile_program("test", _program(), args, dev, {"k": 1})
+    assert loaded
+    other = (jax.device_put(u.Params(c=5.0), dev), args[1])  # new values: same program
+    for a, b in zip(jax.tree_util.tree_leaves(first(*other)),
+                    jax.tree_util.tree_leaves(again(*other)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(again(*other)["y"][1]) == pytest.approx(5.0 * np.sin(1.0))
+    # other static options: another entry
+    _, loaded = cc.compile_program("test", _program(), args, dev, {"k": 2})
+    assert not loaded and len(os.listdir(tmp_path / "programs")) == 2
+    # a broken entry is compiled anew and rewritten
+    path = tmp_path / "programs" / files[0]
+    path.write_bytes(b"not a program")
+    _, loaded = cc.compile_program("test", _program(), args, dev, {"k": 1})
+    assert not loaded and path.stat().st_size > 100
+
+
+def test_cache_can_be_turned_off(tmp_path, restore_cache):
+    assert cc.configure(None) is None
+    assert jax.config.jax_compilation_cache_dir is None
+    dev = jax.devices()[0]
+    args = (u.Params(), jnp.arange(3.0))
+    _, loaded = cc.compile_program("test-off", _program(), args, dev)
+    assert not loaded
+    # the command line's option (it configures before any work: here the output check
+    # fails after that)
+    cc.configure(str(tmp_path / "on"))
+    assert main(["sweep", "--no-cache", "--out", "/proc/x.nc"]) == 2
+    assert cc.current_dir() is None and jax.config.jax_compilation_cache_dir is None
+    assert main(["sweep", "--cache-dir", str(tmp_path / "c"), "--out", "/proc/x.nc"]) == 2
+    assert cc.current_dir() == str(tmp_path / "c")
+    assert os.path.isdir(tmp_path / "c" / "programs")
+
+
+def test_unusable_cache_dir_is_a_clear_error(capsys, restore_cache):
+    assert main(["sweep", "--cache-dir", "/proc/nope", "--out", "s.nc"]) == 2
+    err = capsys.readouterr().err
+    assert "cache directory '/proc/nope' cannot be created" in err and "--no-cache" in err

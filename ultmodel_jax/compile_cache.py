@@ -1,0 +1,148 @@
+"""Compile once per machine: the on-disk caches of compiled programs.
+
+Two caches share one directory, `cache_dir()`:
+
+- `<dir>/xla`: JAX's persistent compilation cache (`jax_compilation_cache_dir`), for
+  every jitted program (Newton, Jacobians, tuning, figures). It skips XLA's compile,
+  not the tracing and lowering before it.
+- `<dir>/programs`: the sweep engine's executables, serialized whole
+  (`jax.experimental.serialize_executable`): loading one skips tracing, lowering and
+  compiling (the engine's pool program traces for about 13 s and lowers for 5 s on this
+  project's 2-core machine, which the XLA cache alone cannot save).
+
+The directory is `$ULTMODEL_CACHE_DIR`, else `$XDG_CACHE_HOME/ultmodel_jax`, else
+`~/.cache/ultmodel_jax`; `ULTMODEL_NO_CACHE=1` turns both caches off. The command line
+and the scripts under `sweeps/` turn the caches on (`configure()`; `--no-cache` and
+`--cache-dir` there); in Python, call `ultmodel_jax.compile_cache.configure()` yourself.
+Entries are written to a temporary file and renamed, so processes can share the
+directory. A program's key holds everything its binary depends on: the package's
+source (a hash of its files), the JAX, jaxlib and XLA versions, `XLA_FLAGS`, the
+device, the argument shapes and dtypes, and the static options. Only load a cache
+directory you wrote yourself: loading a serialized executable can run its code.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import pickle
+import threading
+
+import jax
+
+ENV_DIR = "ULTMODEL_CACHE_DIR"
+ENV_OFF = "ULTMODEL_NO_CACHE"
+
+_state = {"dir": None}  # set by `configure` (before any program is traced)
+_lock = threading.Lock()
+
+
+def default_dir() -> str | None:
+    """The cache directory the environment asks for (None when turned off)."""
+    if os.environ.get(ENV_OFF, "").strip().lower() not in ("", "0", "false", "no"):
+        return None
+    if os.environ.get(ENV_DIR):
+        return os.path.abspath(os.path.expanduser(os.environ[ENV_DIR]))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"),
+                                                            ".cache")
+    return os.path.join(base, "ultmodel_jax")
+
+
+def configure(path: str | None | bool = True) -> str | None:
+    """Turn the caches on at `path` (`True`: `default_dir()`, which honours
+    `ULTMODEL_NO_CACHE`), or off (`None`/`False`). Returns the directory in use.
+    A directory that cannot be created is a `ValueError` naming it."""
+    d = default_dir() if path is True else (None if path in (None, False) else
+                                            os.path.abspath(os.path.expanduser(path)))
+    if d is not None:
+        try:
+            os.makedirs(os.path.join(d, "xla"), exist_ok=True)
+            os.makedirs(os.path.join(d, "programs"), exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"cache directory {d!r} cannot be created ({e.strerror}); "
+                             f"give another with --cache-dir or {ENV_DIR}, or turn the "
+                             f"cache off with --no-cache or {ENV_OFF}=1") from None
+        jax.config.update("jax_compilation_cache_dir", os.path.join(d, "xla"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    else:  # off means off, also where JAX_COMPILATION_CACHE_DIR named a directory
+        jax.config.update("jax_compilation_cache_dir", None)
+    _state["dir"] = d
+    return d
+
+
+def current_dir() -> str | None:
+    return _state["dir"]
+
+
+@functools.cache
+def _source_hash() -> str:
+    h = hashlib.sha256()
+    pkg = os.path.dirname(__file__)
+    for name in sorted(os.listdir(pkg)):
+        if name.endswith(".py"):
+            with open(os.path.join(pkg, name), "rb") as f:
+                h.update(name.encode() + b"\0" + f.read())
+    return h.hexdigest()
+
+
+def _key(name: str, args, device, extra) -> str:
+    import jaxlib
+
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    avals = [(tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
+             for a in leaves]
+    material = {
+        "name": name, "source": _source_hash(), "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__, "platform": device.platform,
+        "device_kind": device.device_kind, "device_id": device.id,
+        "devices": jax.local_device_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "tree": str(tree), "avals": avals, "extra": extra,
+    }
+    return hashlib.sha256(json.dumps(material, sort_keys=True, default=str).encode()
+                          ).hexdigest()
+
+
+def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lock=None):
+    """`jitted.lower(*args).compile()` (`args` placed on `device`), through the program
+    cache when it is on. Returns `(compiled, loaded)`; `loaded`: it came from disk (no
+    tracing, no compiling). A cache entry that does not load is compiled anew.
+    `lower_lock`: a lock held while tracing and lowering, so that threads compiling one
+    function for several devices trace it once (jit's trace cache serves the others)
+    and compile in parallel."""
+    from jax.experimental import serialize_executable as se
+
+    d = current_dir()
+    path = None
+    if d is not None:
+        path = os.path.join(d, "programs", _key(name, args, device, extra) + ".pkl")
+        if os.path.exists(path):
+            try:
+                with open(path, "rb") as f:
+                    blob, in_ex, out_ex = pickle.load(f)
+                in_tree = jax.tree_util.tree_structure(in_ex)
+                out_tree = jax.tree_util.tree_structure(out_ex)
+                return se.deserialize_and_load(blob, in_tree, out_tree,
+                                               execution_devices=[device]), True
+            except Exception:  # noqa: BLE001  (a stale or broken entry: compile anew)
+                pass
+    if lower_lock is None:
+        lowered = jitted.lower(*args)
+    else:
+        with lower_lock:
+            lowered = jitted.lower(*args)
+    compiled = lowered.compile()
+    if path is not None:
+        try:
+            blob, in_tree, out_tree = se.serialize(compiled)
+            # treedefs of equinox modules do not pickle; example trees do
+            in_ex = jax.tree_util.tree_unflatten(in_tree, [0] * in_tree.num_leaves)
+            out_ex = jax.tree_util.tree_unflatten(out_tree, [0] * out_tree.num_leaves)
+            tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+            with open(tmp, "wb") as f:
+                pickle.dump((blob, in_ex, out_ex), f)
+            os.replace(tmp, path)
+        except Exception:  # noqa: BLE001  (a cache that cannot be written: run on)
+            pass
+    return compiled, False
