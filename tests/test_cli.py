@@ -2,12 +2,12 @@
 animation files, and clear errors for bad input (exit code 2, message names the
 parameter)."""
 
-import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from conftest import strict_json
 
 from ultmodel_jax.cli import main
 
@@ -22,7 +22,7 @@ def test_simulate_json_schema(capsys):
     code, out, _ = run_cli(["simulate", "--start", "upright", "--steps", "5", "--json",
                             "--dense-dt", "0.01"], capsys)
     assert code == 0
-    d = json.loads(out)
+    d = strict_json(out)
     assert {"steps_completed", "result", "events", "trajectory"} <= set(d)
     assert isinstance(d["steps_completed"], int)
     assert d["result"] in ("completed", "trunk_tilt", "trunk_low", "moving_backwards")
@@ -47,7 +47,7 @@ def test_simulate_set_and_state(capsys):
             "1.86269904, 0.0, -1.13173128]"
     code, out, _ = run_cli(["simulate", "--state", state, "--set", "c=3800", "--xd-des",
                             "2.5", "--l0-des", "0.05", "--steps", "10", "--json"], capsys)
-    d = json.loads(out)
+    d = strict_json(out)
     assert code == 0 and d["parameters"]["c"] == 3800.0
     assert d["steps_completed"] >= 3 and d["trajectory"] is None
 
@@ -73,7 +73,7 @@ def test_gait_and_animate_write_files(tmp_path, capsys):
     gif = tmp_path / "hop.gif"
     code, out, _ = run_cli(["animate", "--out", str(gif), "--steps", "1", "--fps", "5",
                             "--json"], capsys)
-    assert code == 0 and gif.stat().st_size > 5000 and json.loads(out)["frames"] > 3
+    assert code == 0 and gif.stat().st_size > 5000 and strict_json(out)["frames"] > 3
     code, _, err = run_cli(["animate", "--out", str(tmp_path / "x.avi"), "--steps", "1"],
                            capsys)
     assert code == 2 and ".gif" in err
@@ -91,7 +91,7 @@ def test_sweep_and_plot_sweep(tmp_path, capsys):
                                "--axis", "K=0.1,0.2", "--steps", "3", "--lanes", "4",
                                "--solver", "Dopri5", "--out", out, "--json"], capsys)
     assert code == 0
-    d = json.loads(stdout)
+    d = strict_json(stdout)
     assert d["cells"] == 8 and 0 <= d["stats"]["lane_efficiency"] <= 1
     from ultmodel_jax.sweep import open_sweep
 
@@ -109,3 +109,98 @@ def test_sweep_and_plot_sweep(tmp_path, capsys):
     code, _, err = run_cli(["plot-sweep", str(tmp_path / "none.nc"), "--out", str(png)],
                            capsys)
     assert code == 2 and "no such sweep file" in err
+
+
+# ---------------------------------------------------------------- failures (issue 16)
+
+
+_strict_json = strict_json
+
+
+def test_json_has_no_nan_anywhere():
+    from ultmodel_jax.cli import dumps
+
+    text = dumps({"a": float("nan"), "b": [1.0, float("inf"), np.float64("-inf")],
+                  "c": np.array([np.nan, 2.0]), "d": np.int32(3), "e": np.bool_(True)})
+    assert _strict_json(text) == {"a": None, "b": [1.0, None, None], "c": [None, 2.0],
+                                  "d": 3, "e": True}
+
+
+def test_simulate_json_is_strict_and_an_invalid_start_exits_non_zero(capsys):
+    # the foot below the ground: an invalid start, exit 3, JSON still strict
+    state = "[0.0, 1.0, 0.3, -0.05, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0]"
+    code, out, _ = run_cli(["simulate", "--state", state, "--steps", "2", "--json"],
+                           capsys)
+    assert code == 3
+    d = _strict_json(out)
+    assert d["result"] == "invalid_start" and d["steps_completed"] == 0
+    code, _, err = run_cli(["simulate", "--state", state, "--steps", "2"], capsys)
+    assert code == 3 and "start state is invalid" in err
+
+
+@pytest.mark.parametrize("cmd", [
+    ["sweep", "--out", "/proc/x.nc"],
+    ["gait", "--out", "/proc/x.png"],
+    ["animate", "--out", "/nonexistent-dir/x.gif"],
+    ["plot-sweep", "some.nc", "--out", "/proc/x.png"],
+    ["figures", "--out", "/proc/figs"],
+])
+def test_unwritable_output_is_an_error_before_any_work(cmd, capsys):
+    code, _, err = run_cli(cmd, capsys)
+    assert code == 2 and "--out" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("content,words", [
+    (None, "no such sweep file"),
+    (b"hello, not a netcdf file\n", "not a netCDF sweep file"),
+    ("truncated", "not a netCDF sweep file"),
+])
+def test_plot_sweep_bad_files_are_clear_errors(tmp_path, content, words, capsys):
+    path = tmp_path / "in.nc"
+    if content == "truncated":
+        import xarray as xr
+
+        xr.Dataset({"a": ("x", np.arange(1000.0))}).to_netcdf(path, engine="scipy")
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif content is not None:
+        path.write_bytes(content)
+    code, _, err = run_cli(["plot-sweep", str(path), "--out", str(tmp_path / "o.png")],
+                           capsys)
+    assert code == 2 and words in err and "Traceback" not in err
+    assert "netcdf4" not in err.lower()
+
+
+def test_sweep_refuses_to_clobber_another_result(tmp_path, capsys):
+    out = tmp_path / "s.nc"
+    out.write_bytes(b"a file the user cares about")
+    code, _, err = run_cli(["sweep", "--out", str(out), "--xd-des", "2:3:2", "--l0-des",
+                            "0.05", "--steps", "1"], capsys)
+    assert code == 2 and "--force" in err
+    assert out.read_bytes() == b"a file the user cares about"
+
+
+def test_fixed_point_without_a_cycle_says_so(monkeypatch, capsys):
+    # the search's failure path (the search itself: test_figures.py): no cycle from N
+    # starts is a plain message, exit 3, and strict JSON with nulls, not a "result"
+    from ultmodel_jax import cycles
+
+    monkeypatch.setattr(cycles, "find_cycles", lambda *a, **k: [])
+    code, out, err = run_cli(["fixed-point", "--xd-des", "3.0", "--l0-des", "0.05",
+                              "--section", "touchdown", "--starts", "8"], capsys)
+    assert code == 3 and out == ""
+    assert "no limit cycle found at xd_c_des=3, l0_des=0.05 from 8" in err
+    assert "Traceback" not in err
+    code, out, _ = run_cli(["fixed-point", "--starts", "8", "--json"], capsys)
+    d = _strict_json(out)
+    assert code == 3 and d["result"] == "no_cycle_found"
+    assert d["z"] is None and d["spectral_radius"] is None and d["stable"] is False
+
+
+@pytest.mark.parametrize("cmd,words", [
+    (["gait", "--out", "g.txt"], "must end in one of"),
+    (["animate", "--out", "a.png"], ".gif, .mp4"),
+])
+def test_unknown_output_format_is_an_error_before_any_work(cmd, words, capsys):
+    code, _, err = run_cli(cmd, capsys)
+    assert code == 2 and words in err and "Traceback" not in err

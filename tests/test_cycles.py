@@ -101,3 +101,15 @@ def test_continuation_follows_a_stable_cycle():
     assert line[0].spectral_radius == pytest.approx(0.7204, abs=2e-3)
     assert line[1].spectral_radius == pytest.approx(0.8671, abs=2e-3)
     assert all(c.stable for c in line)
+
+
+def test_new_values_do_not_recompile_newton(cycle):
+    # Newton's program depends on the section and the solver options, not on the
+    # parameter or set-point values (arrays) or the guess
+    from ultmodel_jax import cycles
+
+    n = cycles.newton_fixed_point._cached._cache_size()
+    c2 = find_limit_cycle(u.Params(c=3810.0, K=0.16), u.Setpoints(2.55, 0.051),
+                          z0=cycle.z)
+    assert c2.result == CycleResult.CONVERGED
+    assert cycles.newton_fixed_point._cached._cache_size() == n

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax.cli import main
@@ -19,7 +20,7 @@ FILES = ("gait.png", "sweep.png", "sweep_stable.png", "fixed_points.png",
 def test_figures_quick(tmp_path, capsys):
     out = tmp_path / "figs"
     assert main(["figures", "--quick", "--out", str(out), "--json"]) == 0
-    rep = json.loads(capsys.readouterr().out)
+    rep = strict_json(capsys.readouterr().out)
     for f in FILES:
         assert (out / f).stat().st_size > 1000, f
     claims = rep["claims"]
@@ -40,3 +41,21 @@ def test_figures_bad_selection(tmp_path, capsys):
     assert main(["figures", "--out", str(tmp_path), "--only", "poincare,bogus"]) == 2
     err = capsys.readouterr().err
     assert "unknown figure(s) ['bogus']" in err and "sweep_stable" in err
+
+
+@pytest.mark.slow
+def test_fixed_point_cli_finds_the_cycle_at_the_papers_point(capsys):
+    # `fixed-point` without a guess runs the wide multi-start (`find_cycles`): at the
+    # paper's point (5.0, 0.087), Table I gains, it finds a cycle (the narrow sampler it
+    # used before found none there). 17 starts: the size of the figures' search above,
+    # whose compiled program this reuses.
+    from ultmodel_jax.return_maps import return_map
+
+    assert main(["fixed-point", "--starts", "17", "--json"]) == 0
+    d = strict_json(capsys.readouterr().out)
+    assert d["result"] == "converged" and d["section"] == "apex"
+    z = np.asarray(d["z"])
+    r = return_map("apex")(z, u.Params(), u.Setpoints(5.0, 0.087), u.Thresholds(),
+                           u.SolverOptions())
+    assert np.max(np.abs(np.asarray(r.z) - z)) <= 1e-9
+    assert d["spectral_radius"] > 1.0  # spec section 7: no stable gait with Table I gains

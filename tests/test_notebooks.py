@@ -3,7 +3,6 @@
 The gain-tuning notebook, the longest, runs from `test_notebook_gain_tuning.py`, a
 file of its own, so that pytest-xdist (`--dist loadfile`) can run it beside these."""
 
-import os
 import pathlib
 
 import nbformat
@@ -18,14 +17,16 @@ OWN_FILE = ("gain_tuning.ipynb",)
 
 def execute(name, tmp_path, monkeypatch):
     monkeypatch.setenv("ULTMODEL_NOTEBOOK_QUICK", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = nbformat.read(NB / name, as_version=4)
-    NotebookClient(nb, timeout=900, kernel_name="python3",
+    # a cell that raises makes `execute` raise (CellExecutionError): the test fails
+    NotebookClient(nb, timeout=900, kernel_name="python3", allow_errors=False,
                    resources={"metadata": {"path": str(tmp_path)}}).execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if o.get("output_type") == "error"]
-    assert not errors
-    assert os.path.exists(NB / name)
+    code = [c for c in nb.cells if c.cell_type == "code" and c.source.strip()]
+    assert code and all(c.execution_count is not None for c in code)
+    # figures are shown inline (no backend forced by the package)
+    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {})
+               for c in code for o in c.get("outputs", []))
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in NB.glob("*.ipynb")

@@ -19,6 +19,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax import tuning as tn
@@ -92,7 +93,14 @@ def test_objective_gradient_matches_finite_differences(cycle):
         return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0]["z"]
 
     h = 1e-4
+    n_programs = tn._value_and_grad._cached._cache_size()
     fd = _richardson(obj, u0, h)
+    # other gain values (u) and another problem of the same structure (other
+    # parameter and set-point values) run the same program
+    other = tn.make_problem(u.Params(c=3810.0), u.Setpoints(2.51, 0.05), gains=GAINS,
+                            objective=OB_ALL)
+    tn._value_and_grad(other, jnp.asarray(u0), jnp.asarray(cycle.z))
+    assert tn._value_and_grad._cached._cache_size() == n_programs
     g = np.asarray(grad)
     assert np.all(np.abs(g) > 1e-3)  # every gain matters here
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))
@@ -197,7 +205,7 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
     box = {n: (v * 0.99, v * 1.01, "linear") for n, v in TUNED.items() if n in GAINS}
     p, s5 = u.Params(b_leg=TUNED["b_leg"]), u.Setpoints(5.0, 0.087)
     kw = dict(gains=GAINS, objective=OB_ALL, box=box, n_samples=2, candidates=1,
-              check_steps=5, perturbation=0.075, max_iterations=3)
+              check_steps=5, perturbation=0.075, max_iterations=3, lanes=4)
     res, summary = sc.screen_and_tune(p, s5, **kw)
     assert summary["survivors"] >= 1 and summary["cycles"] >= 1
     assert len(summary["tried"]) == 1
@@ -237,7 +245,7 @@ def test_tune_cli_json(capsys):
                             "--perturbation", "0.01", "--check-steps", "3", "--json"],
                            capsys)
     assert code == 0
-    d = json.loads(out)
+    d = strict_json(out)
     for key in ("section", "coordinates", "gains_before", "gains_after",
                 "objective_history", "multipliers_before", "multipliers_after",
                 "z_before", "z_after", "speed_before", "speed_after", "result"):

@@ -24,6 +24,68 @@ class CLIError(Exception):
     pass
 
 
+# exit codes: 0 done, 2 a user error (the message names the option or file), 3 no
+# result (no limit cycle found, an invalid start state), 130 interrupted (Ctrl-C)
+EXIT_USAGE, EXIT_NO_RESULT, EXIT_INTERRUPTED = 2, 3, 130
+
+
+def _finite(obj):
+    """`obj` with every non-finite float as None (JSON has no NaN or Infinity) and
+    numpy scalars and arrays as Python values."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def dumps(obj) -> str:
+    """Strict JSON (non-finite numbers become null)."""
+    return json.dumps(_finite(obj), allow_nan=False)
+
+
+def check_out(path: str, what: str = "--out", directory: bool = False, exts=None):
+    """Fail before any work when `path` cannot be written: its folder must exist and be
+    writable (`directory`: `path` is a folder to create or reuse); `exts`: the file
+    endings allowed ("image": the formats matplotlib writes)."""
+    if exts == "image":
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        exts = tuple("." + e for e in FigureCanvasAgg(Figure()).get_supported_filetypes())
+    if exts is not None and not path.lower().endswith(tuple(exts)):
+        raise CLIError(f"{what} {path}: must end in one of {', '.join(exts)}")
+    path = os.path.abspath(path)
+    if directory:
+        if os.path.exists(path) and not os.path.isdir(path):
+            raise CLIError(f"{what} {path}: exists and is not a directory")
+        parent = path if os.path.isdir(path) else os.path.dirname(path)
+    else:
+        if os.path.isdir(path):
+            raise CLIError(f"{what} {path}: is a directory; give a file name")
+        parent = os.path.dirname(path)
+    if not os.path.isdir(parent):
+        raise CLIError(f"{what} {path}: the directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CLIError(f"{what} {path}: cannot write in {parent} (permission denied)")
+    try:  # some file systems (e.g. /proc) pass the access test and still refuse
+        import tempfile
+
+        fd, tmp = tempfile.mkstemp(dir=parent, prefix=".ultmodel-write-test-")
+        os.close(fd)
+        os.remove(tmp)
+    except OSError as e:
+        raise CLIError(f"{what} {path}: cannot write in {parent} ({e.strerror})") from None
+
+
 def _common(p: argparse.ArgumentParser):
     p.add_argument("--xd-des", type=float, default=None,
                    help="desired forward speed xd_c_des (m/s), default 5.0")
@@ -44,7 +106,8 @@ def _start_opts(p: argparse.ArgumentParser, default_steps: int):
                         'xd_c, yd_c, xd_f, yd_f, thetad]"')
     p.add_argument("--phi-d", type=float, default=None,
                    help="first swing's desired angle of attack (rad); default: the law")
-    p.add_argument("--steps", type=int, default=default_steps, help="steps to simulate")
+    p.add_argument("--steps", type=int, default=default_steps,
+                   help=f"steps to simulate (default {default_steps})")
 
 
 def _model(args):
@@ -131,7 +194,7 @@ def cmd_simulate(args):
         "version": __version__,
     }
     if args.json:
-        print(json.dumps(out))
+        print(dumps(out))
     else:
         print(f"start {start}: {out['steps_completed']} of {args.steps} steps completed; "
               f"result: {res.label} ({res.message}) at t = {out['t_end']:.4f} s")
@@ -139,35 +202,48 @@ def cmd_simulate(args):
             x = e["state"]
             print(f"  {e['kind']:9s} t={e['t']:8.4f}  y_c={x[1]:.4f}  theta={x[4]:+.4f}  "
                   f"xd_c={x[5]:.4f}  phi_d={e['phi_d']:.4f}")
+    if res == Result.INVALID_START:
+        if not args.json:
+            print(f"ultmodel simulate: the start state is invalid ({res.message})",
+                  file=sys.stderr)
+        return EXIT_NO_RESULT
     return 0
 
 
 def cmd_gait(args):
     from .plotting import gait_figure
 
+    check_out(args.out, exts="image")
     p, s, t, x0, start, sim, dense_trajectory = _run(args)
     tr = dense_trajectory(sim, p, s, dt=args.dt)
     fig = gait_figure(sim, tr, p, s, step=args.cycle)
     fig.savefig(args.out, dpi=args.dpi, bbox_inches="tight")
+    from .plotting import run_summary
+
     info = {"out": args.out, "steps_completed": int(sim.steps_completed),
-            "result": Result(int(sim.result)).label, "cycle": args.cycle}
-    print(json.dumps(info) if args.json else
-          f"wrote {args.out} (run: {info['steps_completed']} steps, {info['result']})")
+            "result": Result(int(sim.result)).label, "cycle": args.cycle,
+            "t_end": float(sim.t_end), "summary": run_summary(sim, args.steps)}
+    print(dumps(info) if args.json else f"wrote {args.out}; the run {info['summary']}")
     return 0
 
 
 def cmd_animate(args):
     from .plotting import animate
 
+    check_out(args.out, exts=(".gif", ".mp4"))
     p, s, t, x0, start, sim, dense_trajectory = _run(args)
     tr = dense_trajectory(sim, p, s, dt=1e-3)
     try:
         n = animate(tr, p, args.out, fps=args.fps, speed=args.speed)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    from .plotting import run_summary
+
     info = {"out": args.out, "frames": n, "steps_completed": int(sim.steps_completed),
-            "result": Result(int(sim.result)).label}
-    print(json.dumps(info) if args.json else f"wrote {args.out} ({n} frames)")
+            "result": Result(int(sim.result)).label, "t_end": float(sim.t_end),
+            "summary": run_summary(sim, args.steps)}
+    print(dumps(info) if args.json else
+          f"wrote {args.out} ({n} frames); the run {info['summary']}")
     return 0
 
 
@@ -197,6 +273,7 @@ def cmd_sweep(args):
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
+    check_out(args.out)
     axes = [("xd_c_des", args.xd_des), ("l0_des", args.l0_des)]
     for item in args.axis:
         if "=" not in item:
@@ -209,9 +286,12 @@ def cmd_sweep(args):
         state, _ = _state(args, p, s)
     try:
         opts = sweep_solver_options(args.solver, args.rtol, args.atol)
+        if os.path.exists(args.out) and not args.force:
+            _check_same_sweep(args.out, axes, p, s, t, args, state, opts)
         ds, st = steps_to_fall(axes, p, s, t, start=args.start or "upright", state=state,
                                phi_d0=args.phi_d, n_steps=args.steps, out=args.out,
                                lanes=args.lanes, chunk_per_device=args.chunk,
+                               save_every=args.save_every,
                                progress=not args.no_progress and not args.json,
                                opts=opts)
     except ValueError as e:
@@ -220,22 +300,41 @@ def cmd_sweep(args):
     info = {"out": args.out, "cells": int(sf.size),
             "survivors": int((sf >= args.steps).sum()), "stats": st.as_dict()}
     if args.json:
-        print(json.dumps(info))
+        print(dumps(info))
     else:
         d = info["stats"]
         print(f"wrote {args.out}: {info['cells']} cells, {info['survivors']} survive "
               f"{args.steps} steps; jit {d['jit_s']:.1f} s, run {d['run_s']:.1f} s, "
               f"{d['us_per_lane_hop']:.0f} us per lane-hop, lane efficiency "
               f"{d['lane_efficiency']:.2f}, {d['devices']} device(s)"
-              + (f", {d['chunks_resumed']} chunk(s) resumed" if d["chunks_resumed"]
-                 else ""))
+              + (f", {d['cells_resumed']} cells resumed" if d["cells_resumed"] else "")
+              + (f"; programs loaded from the cache ({d['programs_loaded']})"
+                 if d["programs_loaded"] else ""))
     return 0
+
+
+def _check_same_sweep(out, axes, p, s, t, args, state, opts):
+    """An existing `out` must be a finished sweep of the same configuration (then it is
+    recomputed and rewritten) unless --force."""
+    from .sweep import make_spec, open_sweep
+
+    spec = make_spec(axes, p, s, t, start=args.start or "upright", state=state,
+                     n_steps=args.steps, opts=opts, phi_d0=args.phi_d)
+    try:
+        old = open_sweep(out).attrs.get("config")
+    except ValueError:
+        old = None
+    if old != json.dumps(spec.config(), sort_keys=True):
+        raise CLIError(f"--out {out} exists and is not this sweep's result (another "
+                       f"grid, parameters or options, or not a sweep file); choose "
+                       f"another --out or give --force to overwrite it")
 
 
 def cmd_plot_sweep(args):
     from .sweep import open_sweep
     from .sweep_plot import plot_sweep
 
+    check_out(args.out, exts="image")
     try:
         ds = open_sweep(args.file)
         isel = {}
@@ -265,18 +364,40 @@ def cmd_fixed_point(args):
     kw = {}
     if args.z0 is not None:
         kw["z0"] = _z0(args)
-    elif args.start is not None or args.state is not None or args.section != "apex":
+    elif args.start is not None or args.state is not None:
         x0, _ = _state(args, p, s)
         kw.update(x0=x0, phi_d0=args.phi_d, warmup_steps=args.warmup)
     else:
+        if args.starts < 1:
+            raise CLIError(f"--starts must be >= 1, got {args.starts}")
         kw.update(n_starts=args.starts, seed=args.seed)
     try:
         cyc = find_limit_cycle(p, s, t, section=args.section, **kw)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    where = f"at xd_c_des={float(s.xd_c_des):g}, l0_des={float(s.l0_des):g}"
+    if cyc is None or cyc.result.label != "converged":
+        if cyc is None:
+            result = "no_cycle_found"
+            why = (f"no limit cycle found {where} from {args.starts} multi-start "
+                   f"guesses (seed {args.seed}): no Newton run converged; try more "
+                   f"--starts, another --seed, or a guess (--z0, --start)")
+        else:
+            result = cyc.result.label
+            why = (f"Newton from the given start did not find a limit cycle {where} "
+                   f"({cyc.result.label}, residual {cyc.residual:.2e} after "
+                   f"{cyc.iterations} steps)")
+        if args.json:
+            print(dumps({"result": result, "message": why, "section": args.section,
+                         "z": None, "residual": None if cyc is None else cyc.residual,
+                         "multipliers": None, "spectral_radius": None,
+                         "stable": False}))
+        else:
+            print(f"ultmodel fixed-point: {why}", file=sys.stderr)
+        return EXIT_NO_RESULT
     out = cyc.as_json()
     if args.json:
-        print(json.dumps(out))
+        print(dumps(out))
     else:
         names = SECTIONS[args.section]
         print(f"{args.section} fixed point ({out['result']}, residual "
@@ -375,7 +496,7 @@ def cmd_tune(args):
             "after": survival_check(res.cycle_after.z, res.params, res.setpoints, t,
                                     fraction=args.perturbation, n_steps=args.check_steps)}
     if args.json:
-        print(json.dumps(out))
+        print(dumps(out))
     else:
         if screen is not None:
             st = screen["start"]
@@ -404,6 +525,7 @@ def cmd_tune(args):
 def cmd_figures(args):
     from .figures import Settings, make_figures
 
+    check_out(args.out, directory=True)
     settings = Settings.quick() if args.quick else Settings()
     if args.starts is not None:
         settings.n_starts = args.starts
@@ -429,7 +551,7 @@ def cmd_figures(args):
     except ValueError as e:
         raise CLIError(str(e)) from None
     if args.json:
-        print(json.dumps(rep))
+        print(dumps(rep))
     else:
         with open(os.path.join(args.out, "report.txt")) as f:
             print(f.read())
@@ -442,6 +564,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="ULT-model hopper simulator (JAX). Angles in radians, SI units.")
     ap.add_argument("--version", action="version", version=__version__)
     sub = ap.add_subparsers(dest="cmd", required=True)
+    cache = argparse.ArgumentParser(add_help=False)
+    g = cache.add_argument_group("compilation cache")
+    g.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="where compiled programs are kept between runs (default "
+                        "$ULTMODEL_CACHE_DIR, else $XDG_CACHE_HOME/ultmodel_jax or "
+                        "~/.cache/ultmodel_jax)")
+    g.add_argument("--no-cache", action="store_true",
+                   help="compile everything anew and keep nothing (also "
+                        "ULTMODEL_NO_CACHE=1)")
+    _add = sub.add_parser
+    sub.add_parser = lambda *a, **k: _add(*a, parents=[cache], **k)
 
     sp = sub.add_parser("simulate", help="simulate N steps from a flight state")
     _common(sp)
@@ -479,11 +612,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="fixed parameter values (repeatable)")
     _start_opts(sw, 100)
-    sw.add_argument("--out", default="sweep.nc", help="output netCDF file")
+    sw.add_argument("--out", default="sweep.nc",
+                    help="output netCDF file (default sweep.nc); progress is kept in "
+                         "OUT.parts until it is complete, and the same command resumes")
+    sw.add_argument("--force", action="store_true",
+                    help="overwrite --out when it holds another sweep's result")
     sw.add_argument("--lanes", type=int, default=512, help="lanes per device")
     sw.add_argument("--chunk", type=int, default=None,
-                    help="cells per device per chunk (resume granularity), default "
-                         "4 x lanes")
+                    help="save progress every CHUNK finished cells per device (default: "
+                         "every 2 %% of the grid), and at least every --save-every s")
+    sw.add_argument("--save-every", type=float, default=10.0,
+                    help="save progress at least every this many seconds (default 10)")
     sw.add_argument("--solver", choices=SWEEP_SOLVERS, default="Dopri8",
                     help="diffrax solver of the sweep engine, default Dopri8 (about 2x "
                          "faster than Tsit5 at rtol 1e-9, and as accurate; README)")
@@ -512,8 +651,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--state", default=None, help="warm up from a 10-vector state")
     fp.add_argument("--phi-d", type=float, default=None)
     fp.add_argument("--warmup", type=int, default=2, help="warm-up steps before Newton")
-    fp.add_argument("--starts", type=int, default=32,
-                    help="multi-start guesses when no guess or start is given")
+    fp.add_argument("--starts", type=int, default=64,
+                    help="multi-start guesses when no guess or start is given (default "
+                         "64)")
     fp.add_argument("--seed", type=int, default=0)
     fp.set_defaults(func=cmd_fixed_point)
 
@@ -604,11 +744,43 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "sweep":
         use_all_cpu_cores()
+    if args.cmd in ("gait", "animate", "plot-sweep", "figures"):
+        import matplotlib
+
+        matplotlib.use("Agg")  # files only; the library leaves the backend to the user
     try:
+        from . import compile_cache
+
+        try:
+            compile_cache.configure(None if args.no_cache else
+                                    (args.cache_dir or True))
+        except ValueError as e:
+            raise CLIError(str(e)) from None
         return args.func(args)
     except CLIError as e:
         print(f"ultmodel {args.cmd}: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except KeyboardInterrupt as e:
+        _interrupted(args, e, sys.argv[1:] if argv is None else argv)
+
+
+def _interrupted(args, e, argv):
+    """Ctrl-C: say what was kept and how to go on, and exit 130 at once (threads that
+    are still compiling cannot be stopped, so the process does not wait for them)."""
+    import shlex
+
+    from .sweep import SweepInterrupted
+
+    msg = f"ultmodel {args.cmd}: interrupted"
+    if isinstance(e, SweepInterrupted) and e.parts:
+        cmd = " ".join(shlex.quote(a) for a in ["ultmodel", *argv])
+        msg += (f"; {e.saved} of {e.total} cells are saved in {e.parts}. The same "
+                f"command resumes:\n  {cmd}")
+    elif isinstance(e, SweepInterrupted):
+        msg += "; nothing was saved (no --out)"
+    print(msg, file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(EXIT_INTERRUPTED)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -161,22 +161,6 @@ def _to_cycle(fp: FixedPoint, section: str, tol: float) -> LimitCycle:
                       result=res, structural_zeros=STRUCTURAL_ZEROS[section], tol=tol)
 
 
-def _guesses(n, params, setpoints, rng):
-    """Random apex-like starts around plausible hopping states (for the multi-start)."""
-    l = float(params.l0) - 0.05
-    out = []
-    for _ in range(n):
-        xd = rng.uniform(0.3, max(float(setpoints.xd_c_des), 0.5) * 1.2)
-        phi = rng.uniform(1.1, 1.5)
-        y_f = rng.uniform(0.02, 0.15)
-        y_c = l * np.sin(phi) + y_f + float(params.d) + rng.uniform(-0.02, 0.05)
-        phi_d = float(params.phi0) + float(params.K) * (float(setpoints.xd_c_des) - xd)
-        out.append(np.array([y_c, 0.9 * l * np.cos(phi), y_f, rng.uniform(-0.2, 0.2),
-                             xd, xd + rng.uniform(-1, 1), rng.uniform(-1, 1),
-                             rng.uniform(-1, 1), phi_d]))
-    return out
-
-
 def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None = None,
                      thresholds: Thresholds | None = None, *, section: str = "apex",
                      z0=None, x0=None, phi_d0=None, warmup_steps: int = 3,
@@ -186,9 +170,10 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
 
     Starts: `z0` (section coordinates); else `x0` (a flight state), simulated for
     `warmup_steps` steps and taken at its last section crossing; else a vmapped
-    multi-start Newton from `n_starts` random apex-like guesses (apex section only),
-    returning the converged cycle with the smallest spectral radius. Converged means
-    `|P(z) - z| <= 10 tol` (default 1e-10)."""
+    multi-start Newton from `n_starts` wide random apex guesses (`find_cycles`),
+    the converged cycle with the smallest spectral radius (on another section: that
+    cycle carried there by one step, then Newton there), or `None` when no start
+    converged. Converged means `|P(z) - z| <= 10 tol` (default 1e-10)."""
     params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
     if section not in SECTIONS:
         raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
@@ -211,22 +196,23 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
         k = valid[-1]
         z0 = np.asarray(to_section(section, jnp.asarray(ev.state[k]), ev.phi_d[k]))
     else:
-        if section != "apex":
-            raise ValueError("the multi-start search runs on the apex section; give z0 "
-                             "or x0 for the touchdown and lift-off sections")
-        rng = np.random.default_rng(seed)
-        Z0 = jnp.asarray(np.stack(_guesses(n_starts, params, setpoints, rng)))
-        fps = _multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
-                            max_steps)
-        conv = np.asarray(fps.converged)
-        rho = np.max(np.abs(np.asarray(fps.multipliers)), axis=1)
-        if conv.any():
-            i = int(np.flatnonzero(conv)[np.argmin(rho[conv])])
-        else:
-            i = int(np.nanargmin(np.where(np.isfinite(np.asarray(fps.residual)),
-                                          np.asarray(fps.residual), np.inf)))
-        fp = jax.tree_util.tree_map(lambda a: a[i], fps)
-        return _to_cycle(fp, section, tol)
+        # the multi-start search (`find_cycles`: wide guesses) runs on the apex section;
+        # for another section, its best apex cycle is carried to that section and
+        # Newton runs there
+        found = find_cycles(params, setpoints, thresholds, n_starts=n_starts, seed=seed,
+                            tol=tol, max_steps=max_steps, opts=opts)
+        if not found:
+            return None
+        best = found[0]
+        if section == "apex":
+            return best
+        from .return_maps import apex_to_state
+
+        x, phi_d = apex_to_state(jnp.asarray(best.z))
+        return find_limit_cycle(params, setpoints, thresholds, section=section,
+                                x0=np.asarray(x), phi_d0=float(phi_d), warmup_steps=1,
+                                tol=tol,
+                                max_steps=max_steps, opts=opts)
     fp = newton_fixed_point(z0, params, setpoints, thresholds, section=section, opts=opts,
                             tol=tol, max_steps=max_steps)
     return _to_cycle(fp, section, tol)

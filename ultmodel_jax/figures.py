@@ -24,10 +24,7 @@ import json
 import os
 import time
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 import numpy as np  # noqa: E402
 
 from .cycles import CycleResult, continue_grid, find_cycles, find_limit_cycle  # noqa: E402
@@ -61,13 +58,13 @@ class Settings:
     n_steps: int = 100
     n_starts: int = 64
     cobweb_steps: int = 25
-    lanes: int = 256
+    lanes: int = 512
 
     @classmethod
     def quick(cls):
         return cls(sweep_xd="4.5:5.1:3", sweep_l0="0.08:0.1:2", stable_xd="2.45:2.55:3",
                    stable_l0="0.045:0.055:2", n_steps=10, n_starts=16, cobweb_steps=6,
-                   lanes=8)
+                   lanes=4)  # the lane count of the test suite's sweeps: one program
 
 
 def _apex_start(z):

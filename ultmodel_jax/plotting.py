@@ -6,19 +6,29 @@ import shutil
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib import animation
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import animation  # noqa: E402
-
-from . import dynamics as dyn  # noqa: E402
-from .params import Params, Setpoints  # noqa: E402
-from .results import Result  # noqa: E402
-from .simulation import Simulation, Trajectory  # noqa: E402
+from . import dynamics as dyn
+from .params import Params, Setpoints
+from .results import Result
+from .simulation import Simulation, Trajectory
 
 TRUNK_UP = 0.45  # m, drawn trunk extent above the CoM (a drawing choice, not a parameter)
+STANCE_SHADE = "#d9e8f5"  # light blue: stance in the time panels
+
+
+def run_summary(sim: Simulation, n_steps: int | None = None) -> str:
+    """In words: how the run ended, e.g. "fell after 2 completed steps at t = 1.234 s:
+    trunk_tilt (the trunk inclination left its band)"."""
+    res = Result(int(sim.result))
+    done = int(sim.steps_completed)
+    if res == Result.COMPLETED:
+        return f"completed all {done} steps" if n_steps is None else (
+            f"completed all {n_steps} steps")
+    return (f"fell after {done} completed step{'s' * (done != 1)} at t = "
+            f"{float(sim.t_end):.3f} s: {res.label} ({res.message})")
 
 
 def _geometry(traj: Trajectory, params: Params):
@@ -61,7 +71,7 @@ def _shade(ax, traj: Trajectory):
     bounds = np.concatenate([[0], edges, [len(t) - 1]])
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         if st[a]:
-            ax.axvspan(t[a], t[b], color="0.88", lw=0)
+            ax.axvspan(t[a], t[b], color=STANCE_SHADE, lw=0)
 
 
 def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Setpoints,
@@ -108,12 +118,11 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
     ax.set_yticks([0, 0.5, 1.0, 1.5])
     ax.set_ylabel("y (m)")
     ax.set_xticks([])
-    res = Result(int(sim.result))
     ax.set_title(
         f"ULT-model gait cycle: xd_c_des = {float(setpoints.xd_c_des):g} m/s, "
-        f"l0_des = {float(setpoints.l0_des):g} m, c = {float(params.c):g} Nm/rad; "
-        f"run: {int(sim.steps_completed)} steps, {res.label}\n"
-        "(captures spread horizontally; black = stance, grey = swing; "
+        f"l0_des = {float(setpoints.l0_des):g} m, c = {float(params.c):g} Nm/rad\n"
+        f"run: {run_summary(sim)}\n"
+        "(captures spread horizontally; black = stance, grey = flight; "
         "red: VPP and ground reaction)", fontsize=9)
 
     t = tr.t - t0
@@ -134,7 +143,7 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
             a.axhline(float(params.l0), color="tab:blue", ls=":", lw=1)
         if k < 3:
             a.tick_params(labelbottom=False)
-    a.set_xlabel("time since touchdown (s)  [grey: stance]")
+    a.set_xlabel("time since touchdown (s)  [shaded blue: stance]")
     return fig
 
 

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.colors import BoundaryNorm, ListedColormap
+from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
+SURVIVOR_COLOUR = "#ff8c00"  # orange: apart from viridis and the red X
+WORDS = {
+    "xd_c_des": "desired forward speed", "l0_des": "swing-leg retraction",
+    "c": "swing-leg stiffness", "b": "swing-leg damping", "K": "foot-placement gain",
+    "phi0": "neutral angle of attack", "d_vpp": "VPP height above the CoM",
+    "delta": "VPP angle offset", "b_leg": "swing-leg axial damping",
+    "phi_d0": "first angle of attack", "m_c": "trunk mass", "m_f": "foot mass",
+    "J": "trunk inertia", "d": "CoM to hip distance", "l0": "leg rest length",
+    "k": "leg stiffness", "g": "gravity",
+}
 
 PAPER_POINTS = {"diamond": (5.0, 0.087, "D", "tab:green"),
                 "X": (4.6, 0.091, "X", "tab:red")}
@@ -31,7 +41,7 @@ def plot_sweep(ds, isel: dict | None = None):
     x = ds[xname].values if xname in ds else np.zeros(1)
     y = ds[yname].values if yname in ds else np.zeros(1)
     v = sl.values.T.astype(float)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = plt.subplots(figsize=(7, 5.6))
 
     def edges(a):
         if len(a) == 1:
@@ -40,31 +50,37 @@ def plot_sweep(ds, isel: dict | None = None):
         return np.concatenate([[2 * a[0] - m[0]], m, [2 * a[-1] - m[-1]]])
 
     fallen = np.ma.masked_where(v >= n_steps, v)
-    top = float(fallen.max()) if fallen.count() else 1.0
-    mesh = ax.pcolormesh(edges(x), edges(y), fallen, cmap="viridis", vmin=0,
-                         vmax=max(top, 1.0), shading="flat")
-    surv = np.ma.masked_where(v < n_steps, np.ones_like(v))
-    ax.pcolormesh(edges(x), edges(y), surv, cmap=ListedColormap(["#ffb000"]),
-                  shading="flat")
-    cb = fig.colorbar(mesh, ax=ax)
-    cb.set_label(f"steps to fall (cells surviving all {n_steps} steps: orange)")
+    top = int(fallen.max()) if fallen.count() else 0
+    # one colour per whole number of steps (viridis without its yellow end, so that the
+    # survivors stand apart)
+    base = plt.get_cmap("viridis")
+    cmap = ListedColormap(base(np.linspace(0.0, 0.8, top + 1)))
+    norm = BoundaryNorm(np.arange(-0.5, top + 1.5), cmap.N)
     ex, ey = edges(x), edges(y)
+    mesh = ax.pcolormesh(ex, ey, fallen, cmap=cmap, norm=norm, shading="flat")
+    surv = np.ma.masked_where(v < n_steps, np.ones_like(v))
+    n_here = int(surv.count())
+    ax.pcolormesh(ex, ey, surv, cmap=ListedColormap([SURVIVOR_COLOUR]), shading="flat")
+    cb = fig.colorbar(mesh, ax=ax, ticks=MaxNLocator(integer=True, nbins=10))
+    cb.set_label("steps completed before the fall")
+    handles = []
+    if n_here:
+        handles.append(Patch(facecolor=SURVIVOR_COLOUR, edgecolor="k",
+                             label=f"survives all {n_steps} steps ({n_here} cells)"))
     if (xname, yname) == ("xd_c_des", "l0_des"):
         for name, (px, py, m, c) in PAPER_POINTS.items():
             inside = ex[0] <= px <= ex[-1] and ey[0] <= py <= ey[-1]
-            ax.plot(px, py, m, color=c, ms=10, mec="k",
-                    label=f"paper '{name}' ({px}, {py})"
-                          + ("" if inside else ", outside this grid"))
-        ax.legend(loc="upper left", fontsize=8)
+            (h,) = ax.plot(px, py, m, color=c, ms=10, mec="k", ls="none",
+                           label=f"paper's '{name}' point ({px}, {py})"
+                                 + ("" if inside else ", outside this grid"))
+            handles.append(h)
+    if handles:  # below the axes, off the data
+        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14),
+                  ncol=min(len(handles), 3), fontsize=8, frameon=False)
     ax.set_xlim(ex[0], ex[-1])
     ax.set_ylim(ey[0], ey[-1])
-
-    def label(n):
-        u = ds[n].attrs.get("units", "") if n in ds else ""
-        return f"{n} ({u})" if u else n
-
-    ax.set_xlabel(label(xname))
-    ax.set_ylabel(label(yname))
+    ax.set_xlabel(axis_label(ds, xname))
+    ax.set_ylabel(axis_label(ds, yname))
     n_surv = int((sf.values >= n_steps).sum())
     fixed = ", ".join(f"{k} = {float(ds[k][i]):g}" for k, i in isel.items())
     ax.set_title(f"ULT-model steps to fall (N = {n_steps}, start {ds.attrs['start']})\n"
@@ -72,3 +88,13 @@ def plot_sweep(ds, isel: dict | None = None):
                  fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def axis_label(ds, name: str) -> str:
+    """`words name (units)`, e.g. "desired forward speed xd_c_des (m/s)"; a start
+    offset `d_<state>` reads "start offset of <state>"."""
+    u = ds[name].attrs.get("units", "") if name in ds else ""
+    words = WORDS.get(name) or (f"start offset of {name[2:]}" if name.startswith("d_")
+                                else "")
+    text = f"{words} {name}" if words else name
+    return f"{text} ({u})" if u else text
