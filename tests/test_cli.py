@@ -182,19 +182,23 @@ def test_sweep_refuses_to_clobber_another_result(tmp_path, capsys):
 
 def test_fixed_point_without_a_cycle_says_so(monkeypatch, capsys):
     # the search's failure path (the search itself: test_figures.py): no cycle from N
-    # starts is a plain message, exit 3, and strict JSON with nulls, not a "result"
+    # starts is a plain message with the commonest reason, exit 3, and strict JSON
+    # with nulls, not a "result"
     from ultmodel_jax import cycles
 
-    monkeypatch.setattr(cycles, "find_cycles", lambda *a, **k: [])
+    monkeypatch.setattr(cycles, "_search", lambda *a, **k: (
+        [], {"trunk_tilt": 5, "newton_not_converged": 3}))
     code, out, err = run_cli(["fixed-point", "--xd-des", "3.0", "--l0-des", "0.05",
                               "--section", "touchdown", "--starts", "8"], capsys)
     assert code == 3 and out == ""
     assert "no limit cycle found at xd_c_des=3, l0_des=0.05 from 8" in err
+    assert "most starts ended with trunk_tilt (5 of 8;" in err
     assert "Traceback" not in err
     code, out, _ = run_cli(["fixed-point", "--starts", "8", "--json"], capsys)
     d = _strict_json(out)
     assert code == 3 and d["result"] == "no_cycle_found"
     assert d["z"] is None and d["spectral_radius"] is None and d["stable"] is False
+    assert d["residual"] is None and d["failures"]["trunk_tilt"] == 5
 
 
 @pytest.mark.parametrize("cmd,words", [

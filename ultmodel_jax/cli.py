@@ -376,22 +376,26 @@ def cmd_fixed_point(args):
     except ValueError as e:
         raise CLIError(str(e)) from None
     where = f"at xd_c_des={float(s.xd_c_des):g}, l0_des={float(s.l0_des):g}"
-    if cyc is None or cyc.result.label != "converged":
-        if cyc is None:
-            result = "no_cycle_found"
+    if cyc.result.label != "converged":
+        if cyc.result.label == "no_cycle_found":
             why = (f"no limit cycle found {where} from {args.starts} multi-start "
-                   f"guesses (seed {args.seed}): no Newton run converged; try more "
-                   f"--starts, another --seed, or a guess (--z0, --start)")
+                   f"guesses (seed {args.seed})")
+            common = cyc.most_common_failure
+            if common is not None:
+                label, count = common
+                why += (f": most starts ended with {label} ({count} of {args.starts}; "
+                        + ", ".join(f"{k} {v}" for k, v in sorted(cyc.failures.items()))
+                        + ")")
+            why += "; try more --starts, another --seed, or a guess (--z0, --start)"
         else:
-            result = cyc.result.label
             why = (f"Newton from the given start did not find a limit cycle {where} "
                    f"({cyc.result.label}, residual {cyc.residual:.2e} after "
                    f"{cyc.iterations} steps)")
         if args.json:
-            print(dumps({"result": result, "message": why, "section": args.section,
-                         "z": None, "residual": None if cyc is None else cyc.residual,
-                         "multipliers": None, "spectral_radius": None,
-                         "stable": False}))
+            out = cyc.as_json()
+            out.update(message=why, z=None, multipliers=None, jacobian=None,
+                       spectral_radius=None, stable=False)
+            print(dumps(out))
         else:
             print(f"ultmodel fixed-point: {why}", file=sys.stderr)
         return EXIT_NO_RESULT

@@ -39,6 +39,7 @@ class CycleResult(enum.IntEnum):
     CONVERGED = 0
     NOT_CONVERGED = 1  # Newton stopped with |P(z) - z| > tol
     MAP_FAILED = 2  # the return map itself fails at the last iterate (a fall)
+    NO_CYCLE_FOUND = 3  # a multi-start search: no start converged (see `failures`)
 
     @property
     def label(self):
@@ -119,6 +120,15 @@ class LimitCycle:
     result: CycleResult
     structural_zeros: int  # multipliers that are 0 by construction on this section
     tol: float
+    # a multi-start search's starts that did not converge, by why: the return map's
+    # result label (a fall at the last iterate) or "newton_not_converged"
+    failures: dict | None = None
+
+    @property
+    def most_common_failure(self) -> tuple[str, int] | None:
+        if not self.failures:
+            return None
+        return max(self.failures.items(), key=lambda kv: kv[1])
 
     @property
     def spectral_radius(self) -> float:
@@ -142,6 +152,7 @@ class LimitCycle:
             "period": self.period,
             "stable": self.stable,
             "result": self.result.label,
+            "failures": self.failures,
         }
 
 
@@ -172,8 +183,9 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
     `warmup_steps` steps and taken at its last section crossing; else a vmapped
     multi-start Newton from `n_starts` wide random apex guesses (`find_cycles`),
     the converged cycle with the smallest spectral radius (on another section: that
-    cycle carried there by one step, then Newton there), or `None` when no start
-    converged. Converged means `|P(z) - z| <= 10 tol` (default 1e-10)."""
+    cycle carried there by one step, then Newton there); when no start converged, a
+    result `NO_CYCLE_FOUND` with NaN numbers and `failures` (why the starts failed).
+    Converged means `|P(z) - z| <= 10 tol` (default 1e-10)."""
     params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
     if section not in SECTIONS:
         raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
@@ -199,10 +211,18 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
         # the multi-start search (`find_cycles`: wide guesses) runs on the apex section;
         # for another section, its best apex cycle is carried to that section and
         # Newton runs there
-        found = find_cycles(params, setpoints, thresholds, n_starts=n_starts, seed=seed,
-                            tol=tol, max_steps=max_steps, opts=opts)
+        found, failures = _search(params, setpoints, thresholds, n_starts, seed, (), tol,
+                                  max_steps, opts)
         if not found:
-            return None
+            n = len(SECTIONS[section])
+            nan = np.full(n, np.nan)
+            return LimitCycle(section=section, coordinates=SECTIONS[section], z=nan,
+                              residual=float("nan"), iterations=0,
+                              multipliers=nan.astype(complex),
+                              jacobian=np.full((n, n), np.nan), period=float("nan"),
+                              result=CycleResult.NO_CYCLE_FOUND,
+                              structural_zeros=STRUCTURAL_ZEROS[section], tol=tol,
+                              failures=failures)
         best = found[0]
         if section == "apex":
             return best
@@ -459,14 +479,29 @@ def find_cycles(params: Params | None = None, setpoints: Setpoints | None = None
     `n_starts` wide random guesses (plus any given `guesses`), sorted by spectral
     radius (may be empty)."""
     params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    return _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_steps,
+                   opts)[0]
+
+
+def _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_steps, opts):
+    """`(cycles, failures)`: `find_cycles`' list, and the starts that did not converge
+    counted by why (the map's result label at the last iterate, or
+    "newton_not_converged")."""
+    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
     Z0 = _wide_guesses(n_starts, params, setpoints, np.random.default_rng(seed))
     if len(guesses):
         Z0 = np.concatenate([np.asarray(guesses, float).reshape(-1, 9), Z0])
     Z0 = jnp.asarray(Z0)
     fps = _multi_newton(Z0, params, setpoints, thresholds, "apex", opts, tol, max_steps)
     out = []
-    for i in np.flatnonzero(np.asarray(fps.converged)):
+    conv = np.asarray(fps.converged)
+    for i in np.flatnonzero(conv):
         c = _to_cycle(jax.tree_util.tree_map(lambda a, i=i: a[i], fps), "apex", tol)
         if all(np.max(np.abs(c.z - o.z)) > 1e-6 for o in out):
             out.append(c)
-    return sorted(out, key=lambda c: c.spectral_radius)
+    failures = {}
+    for code in np.asarray(fps.map_result)[~conv]:
+        why = ("newton_not_converged" if int(code) == Result.COMPLETED
+               else Result(int(code)).label)
+        failures[why] = failures.get(why, 0) + 1
+    return sorted(out, key=lambda c: c.spectral_radius), failures
