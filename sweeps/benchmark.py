@@ -62,7 +62,7 @@ def main(argv=None):
     use_all_cpu_cores()
     from ultmodel_jax import compile_cache
 
-    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
+    compile_cache.configure(xla=False)  # fresh engine compiles; ULTMODEL_NO_CACHE=1: off
     import jax
     import numpy as np
 

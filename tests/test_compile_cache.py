@@ -91,3 +91,23 @@ def test_unusable_cache_dir_is_a_clear_error(capsys, restore_cache):
     assert main(["sweep", "--cache-dir", "/proc/nope", "--out", "s.nc"]) == 2
     err = capsys.readouterr().err
     assert "cache directory '/proc/nope' cannot be created" in err and "--no-cache" in err
+
+
+def test_an_executable_from_jaxs_cache_is_not_stored(tmp_path, restore_cache):
+    # serialized again, an executable that JAX's persistent cache returned lacks its
+    # kernels (it loads in another process, then fails: "Function ... not found"), so
+    # the program cache stores fresh compiles only
+    cc.configure(str(tmp_path), xla=True)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:
+        dev = jax.devices()[0]
+        args = (u.Params(c=7.0), jnp.arange(5.0))
+        _program().lower(*args).compile()  # fresh: into JAX's cache
+        compiled, loaded = cc.compile_program("from-xla", _program(), args, dev)
+        assert not loaded and cc._tls.xla_hit  # JAX's cache answered
+        assert os.listdir(tmp_path / "programs") == []
+        assert float(compiled(*args)["y"][1]) == pytest.approx(7.0 * np.sin(1.0))
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

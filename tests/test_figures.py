@@ -47,15 +47,26 @@ def test_figures_bad_selection(tmp_path, capsys):
 def test_fixed_point_cli_finds_the_cycle_at_the_papers_point(capsys):
     # `fixed-point` without a guess runs the wide multi-start (`find_cycles`): at the
     # paper's point (5.0, 0.087), Table I gains, it finds a cycle (the narrow sampler it
-    # used before found none there). 17 starts: the size of the figures' search above,
-    # whose compiled program this reuses.
+    # used before found none there with its default starts). 17 starts: the size of
+    # the figures' search above, whose compiled program this reuses; with so few
+    # starts a seed may find none, which must then be said plainly (exit 3).
     from ultmodel_jax.return_maps import return_map
 
-    assert main(["fixed-point", "--starts", "17", "--json"]) == 0
-    d = strict_json(capsys.readouterr().out)
-    assert d["result"] == "converged" and d["section"] == "apex"
-    z = np.asarray(d["z"])
+    found = None
+    for seed in range(8):
+        code = main(["fixed-point", "--starts", "17", "--seed", str(seed), "--json"])
+        d = strict_json(capsys.readouterr().out)
+        assert code in (0, 3)
+        if code == 3:
+            assert d["result"] == "no_cycle_found" and d["z"] is None
+            assert sum(d["failures"].values()) == 17
+            continue
+        found = d
+        break
+    assert found is not None, "no cycle from 8 x 17 wide starts"
+    assert found["result"] == "converged" and found["section"] == "apex"
+    z = np.asarray(found["z"])
     r = return_map("apex")(z, u.Params(), u.Setpoints(5.0, 0.087), u.Thresholds(),
                            u.SolverOptions())
     assert np.max(np.abs(np.asarray(r.z) - z)) <= 1e-9
-    assert d["spectral_radius"] > 1.0  # spec section 7: no stable gait with Table I gains
+    assert found["spectral_radius"] > 1.0  # spec section 7: no stable gait, Table I

@@ -733,6 +733,10 @@ def use_all_cpu_cores():
     this machine's AVX-512 CPU, Dopri8 benchmark sweep: 37.5 against 45.0 us per
     lane-hop, with bitwise equal results. Only effective before JAX starts its
     backends."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():  # too late (e.g. main() called in-process)
+        return
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
@@ -756,8 +760,9 @@ def main(argv=None) -> int:
         from . import compile_cache
 
         try:
-            compile_cache.configure(None if args.no_cache else
-                                    (args.cache_dir or True))
+            # the sweep compiles the engine fresh (compile_cache.compile_program)
+            compile_cache.configure(None if args.no_cache else (args.cache_dir or True),
+                                    xla=args.cmd != "sweep")
         except ValueError as e:
             raise CLIError(str(e)) from None
         return args.func(args)

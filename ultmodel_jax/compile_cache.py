@@ -36,7 +36,16 @@ ENV_DIR = "ULTMODEL_CACHE_DIR"
 ENV_OFF = "ULTMODEL_NO_CACHE"
 
 _state = {"dir": None}  # set by `configure` (before any program is traced)
-_lock = threading.Lock()
+_tls = threading.local()  # per thread: did the last compile come from JAX's cache?
+
+
+def _on_event(event, **_):
+    # JAX records its events in the thread that compiles
+    if event == "/jax/compilation_cache/cache_hits":
+        _tls.xla_hit = True
+
+
+jax.monitoring.register_event_listener(_on_event)
 
 
 def default_dir() -> str | None:
@@ -50,9 +59,10 @@ def default_dir() -> str | None:
     return os.path.join(base, "ultmodel_jax")
 
 
-def configure(path: str | None | bool = True) -> str | None:
+def configure(path: str | None | bool = True, xla: bool = True) -> str | None:
     """Turn the caches on at `path` (`True`: `default_dir()`, which honours
-    `ULTMODEL_NO_CACHE`), or off (`None`/`False`). Returns the directory in use.
+    `ULTMODEL_NO_CACHE`), or off (`None`/`False`); `xla=False` keeps JAX's persistent
+    cache off (the sweeps: see `compile_program`). Returns the directory in use.
     A directory that cannot be created is a `ValueError` naming it."""
     d = default_dir() if path is True else (None if path in (None, False) else
                                             os.path.abspath(os.path.expanduser(path)))
@@ -64,6 +74,7 @@ def configure(path: str | None | bool = True) -> str | None:
             raise ValueError(f"cache directory {d!r} cannot be created ({e.strerror}); "
                              f"give another with --cache-dir or {ENV_DIR}, or turn the "
                              f"cache off with --no-cache or {ENV_OFF}=1") from None
+    if d is not None and xla:
         jax.config.update("jax_compilation_cache_dir", os.path.join(d, "xla"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     else:  # off means off, also where JAX_COMPILATION_CACHE_DIR named a directory
@@ -110,7 +121,13 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     tracing, no compiling). A cache entry that does not load is compiled anew.
     `lower_lock`: a lock held while tracing and lowering, so that threads compiling one
     function for several devices trace it once (jit's trace cache serves the others)
-    and compile in parallel."""
+    and compile in parallel.
+
+    An executable that JAX's persistent cache returned is not stored: serialized
+    again, it lacks the kernels' code (measured with jax 0.10.2 on CPU: such a file
+    loads and then fails with "Function ... not found"), so only fresh compiles are
+    stored, and the sweep command runs with JAX's cache off (`configure(xla=False)`)
+    so that its compiles are fresh."""
     from jax.experimental import serialize_executable as se
 
     d = current_dir()
@@ -132,8 +149,9 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     else:
         with lower_lock:
             lowered = jitted.lower(*args)
+    _tls.xla_hit = False
     compiled = lowered.compile()
-    if path is not None:
+    if path is not None and not _tls.xla_hit:
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
             # treedefs of equinox modules do not pickle; example trees do

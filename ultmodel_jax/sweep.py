@@ -597,8 +597,6 @@ def steps_to_fall(
     `opts`: the solver (default `DEFAULT_OPTS`: Dopri8, rtol 1e-9, atol 1e-10). `stop`:
     a `threading.Event` that interrupts the run like Ctrl-C (`SweepInterrupted`, what
     finished is saved). Ctrl-C raises `SweepInterrupted` the same way."""
-    import threading
-
     spec = make_spec(axes, params, setpoints, thresholds, start, state, n_steps, opts,
                      phi_d0)
     if not (isinstance(lanes, (int, np.integer)) and lanes >= 2):
@@ -642,6 +640,7 @@ def steps_to_fall(
     prog = _Progress(spec, parts, pid, float(save_every), save_cells)
     if parts is not None:
         stats.cells_resumed = prog.load_parts()
+    saves0 = prog.saves
     todo = np.flatnonzero(~prog.done)
     todo = todo[todo % nproc == pid]  # this process's cells
     show = progress and pid == 0
@@ -696,7 +695,7 @@ def steps_to_fall(
     r = prog.results
     stats.cells = int(ran.sum())
     stats.hops = int(r["steps"][ran].sum() + (r["result"][ran] != Result.COMPLETED).sum())
-    stats.saves = prog.saves
+    stats.saves = prog.saves - saves0
 
     if nproc > 1:
         # Processes meet through the shared folder, not a collective: their shares may
