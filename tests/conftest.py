@@ -11,7 +11,11 @@ import tempfile
 # programs (return maps, their Jacobians, the tuning objective) are compiled once.
 # The engine's program cache (`ultmodel_jax.compile_cache`) lives beside it, so that the
 # command-line sweeps the tests start load the programs the tests compiled (same
-# XLA_FLAGS: one CPU device, the CLI's vector width).
+# XLA_FLAGS: one CPU device, and a vector width given, so that the CLI keeps it). The
+# width is XLA's default, 256. With the CLI's 512 here the suite took 2349 s (before,
+# about 1000 s), and most of the increase was in tests the sweep engine does not enter
+# (the tuning gradient check 461 s, the two long notebooks 504-516 s, the figures 399 s;
+# before: 209-263 s), which points to the width (not measured apart).
 if "ULTMODEL_CACHE_DIR" not in os.environ:  # this process owns it (pytest-xdist's
     # workers inherit it from the controlling process): removed when the run ends
     os.environ["ULTMODEL_CACHE_DIR"] = tempfile.mkdtemp(prefix="ultmodel-jax-cache-")
@@ -19,7 +23,7 @@ if "ULTMODEL_CACHE_DIR" not in os.environ:  # this process owns it (pytest-xdist
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(os.environ["ULTMODEL_CACHE_DIR"], "xla"))
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1 "
-                                   "--xla_cpu_prefer_vector_width=512")
+                                   "--xla_cpu_prefer_vector_width=256")
 os.environ.pop("ULTMODEL_NO_CACHE", None)
 
 import jax  # noqa: E402
