@@ -367,7 +367,6 @@ class PoolRunner:
         `RESULT_FIELDS`); `stop` (a `threading.Event`) ends the run after the calls in
         flight. `on_compiled()` is called once all devices have their programs."""
         import queue as queue_mod
-        import threading
 
         ids = np.asarray(ids, np.int64)
         # each device's share, cells interleaved (balanced), popped from the end; a
@@ -442,8 +441,6 @@ class PoolRunner:
         an error in a device thread is raised here; Ctrl-C (or `stop.set()`) stops the
         device threads after their calls in flight (about a second) and raises
         `KeyboardInterrupt`."""
-        import threading
-
         stop = threading.Event() if stop is None else stop
         threads, errors = self.run(build, ids, n_steps, report, stop, stats,
                                    on_compiled=on_compiled)
@@ -501,8 +498,6 @@ class _Progress:
 
     def __init__(self, spec: SweepSpec, parts: str | None, pid: int, save_s: float,
                  save_cells: int):
-        import threading
-
         n = spec.n_cells
         self.results = {
             "steps": np.zeros(n, np.int32),
