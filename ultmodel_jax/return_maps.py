@@ -1,4 +1,4 @@
-"""Return (Poincare) maps on the apex, touchdown and lift-off sections (spec section 6).
+"""Return (Poincare) maps on the apex, touchdown and lift-off sections (docs/model.md).
 
 Each map is a pure JAX function `P(z, params, setpoints, thresholds, opts) -> MapResult`
 (no `jit` inside: wrap, `vmap` or `jacfwd` it as needed; `jax.jacfwd` works because the
@@ -18,6 +18,7 @@ Sections and coordinates:
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from . import controller as ctl
@@ -103,6 +104,31 @@ def _advance_if(hs: HybridState, do, params, setpoints, thresholds, opts):
     return new, jnp.where(do, kind, -1)
 
 
+def _segments(hs: HybridState, if_apex, liftoff_after, params, setpoints, thresholds,
+              opts):
+    """`len(if_apex)` segments in one `lax.scan` (one copy of the segment solve in the
+    compiled program, not one per segment: a third of the map's trace and compile
+    time). Segment `i` runs only where `if_apex[i]` is False or the segment before it
+    ended at an apex; `advance` is `_advance_if` with `do` True, bit for bit.
+    Returns `(state, kind of the last segment, state after segment liftoff_after)`
+    (`liftoff_after = -1`: the start state)."""
+    flags = jnp.asarray(if_apex)
+    idx = jnp.arange(len(if_apex))
+
+    def body(carry, xs):
+        hs, lo, kind = carry
+        cond, i = xs
+        do = jnp.where(cond, kind == KIND_APEX, True)
+        new, k = _advance_if(hs, do, params, setpoints, thresholds, opts)
+        lo = jax.tree_util.tree_map(lambda a, b: jnp.where(i == liftoff_after, a, b),
+                                    new, lo)
+        return (new, lo, k), None
+
+    (hs, lo, kind), _ = jax.lax.scan(body, (hs, hs, jnp.asarray(-1, jnp.int32)),
+                                     (flags, idx))
+    return hs, kind, lo
+
+
 def _defaults(params, setpoints, thresholds, opts):
     return (Params() if params is None else params,
             Setpoints() if setpoints is None else setpoints,
@@ -121,10 +147,9 @@ def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapR
     params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
     x, phi_d = apex_to_state(z)
     hs = flight_start(x, 0.0, phi_d)
-    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # touchdown
-    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
-    lo = hs
-    hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex (or touchdown)
+    # touchdown, lift-off, apex (or touchdown)
+    hs, kind, lo = _segments(hs, (False, False, False), 1, params, setpoints,
+                             thresholds, opts)
     return _finish(hs, kind == KIND_APEX, state_to_apex(hs.x, hs.phi_d), lo)
 
 
@@ -133,10 +158,9 @@ def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) ->
     params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
     x, phi_d = touchdown_to_state(z, params, setpoints)
     hs = stance_start(x, 0.0, phi_d)
-    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
-    lo = hs
-    hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex or touchdown
-    hs, _ = _advance_if(hs, kind == KIND_APEX, params, setpoints, thresholds, opts)
+    # lift-off, apex or touchdown, touchdown if the one before was an apex
+    hs, _, lo = _segments(hs, (False, False, True), 0, params, setpoints, thresholds,
+                          opts)
     return _finish(hs, jnp.asarray(True), state_to_touchdown(hs.x), lo)
 
 
@@ -148,10 +172,9 @@ def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> M
     bad = ~jnp.isfinite(x[0])  # hip higher than l0 above the foot: no such lift-off
     hs = eqx.tree_at(lambda h: (h.done, h.code), hs,
                      (bad, jnp.where(bad, Result.INVALID_START, hs.code).astype(jnp.int32)))
-    lo = hs
-    hs, kind = advance(hs, params, setpoints, thresholds, opts)  # apex or touchdown
-    hs, _ = _advance_if(hs, kind == KIND_APEX, params, setpoints, thresholds, opts)
-    hs, _ = advance(hs, params, setpoints, thresholds, opts)  # lift-off
+    # apex or touchdown, touchdown if the one before was an apex, lift-off
+    hs, _, lo = _segments(hs, (False, True, False), -1, params, setpoints, thresholds,
+                          opts)
     return _finish(hs, jnp.asarray(True), state_to_liftoff(hs.x, hs.phi_d), lo)
 
 

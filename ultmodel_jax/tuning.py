@@ -38,7 +38,7 @@ Objective terms (weights in `Objective`; a weight of 0 drops the term):
   cycle / period.
 - `robustness` (apex section): the mean log-contraction of the distance to the cycle over
   `robustness_hops` hops of the nonlinear map, started from the cycle's apex with `y_c`
-  lowered by `perturbation` (spec section 6's test: 7.5 %):
+  lowered by `perturbation` (the paper's test, 7.5 %: docs/model.md):
   `(1/m) log(|P^m(z_p) - z*| / |z_p - z*|)`. Negative when the perturbation shrinks; a
   fall within the hops makes it infinite (the step is rejected). It is a differentiable
   stand-in for "the largest perturbation the cycle survives", which is a step function of
@@ -74,7 +74,7 @@ from .results import Result
 from .return_maps import SECTIONS, apex_to_state, from_section, return_map
 from .solver import SolverOptions
 
-#: the controller gains of the paper (spec section 4), the VPP offset angle `delta`
+#: the controller gains of the paper (docs/model.md), the VPP offset angle `delta`
 #: (Table I, 0 there) and the optional leg damper
 GAIN_NAMES = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
 TUNABLE = GAIN_NAMES + SETPOINT_NAMES
@@ -268,8 +268,12 @@ class _Problem(eqx.Module):
         `u` through the fixed point)."""
         z, iters, _ = self.fixed_point(u, z0)
         p, s = self.models(u)
-        r = self.map(z, u)
-        J = jax.jacfwd(lambda zz: self.map(zz, u).z)(z)
+
+        def zmap(zz):  # the map and its Jacobian from one forward pass
+            m = self.map(zz, u)
+            return m.z, m
+
+        J, r = jax.jacfwd(zmap, has_aux=True)(z)
         ob = self.objective
         w = dict(zip(WEIGHTS, self.weights, strict=True))
         rho_s = gelfand_radius(J, ob.gelfand_squarings)
@@ -287,11 +291,14 @@ class _Problem(eqx.Module):
         if ob.robustness > 0:
             zp = perturb_apex(z, ob.perturbation)
             d0 = jnp.linalg.norm(zp - z)
-            zk, ok = zp, jnp.asarray(True)
-            for _ in range(ob.robustness_hops):
+
+            def hop(carry, _):  # a scan: one copy of the map in the program
+                zk, ok = carry
                 rk = self.map(zk, u)
-                ok = ok & (rk.result == Result.COMPLETED)
-                zk = rk.z
+                return (rk.z, ok & (rk.result == Result.COMPLETED)), None
+
+            (zk, ok), _ = jax.lax.scan(hop, (zp, jnp.asarray(True)), None,
+                                       length=ob.robustness_hops)
             contraction = jnp.where(
                 ok, jnp.log(jnp.linalg.norm(zk - z) / d0) / ob.robustness_hops, jnp.inf)
             total = total + w["robustness"] * contraction
@@ -591,7 +598,7 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
 
 def perturbed_start(z_apex, fraction: float = 0.075):
     """`(x0, phi_d0)`: the cycle's apex with the trunk height lowered by `fraction`
-    (spec section 6's perturbation test), everything else unchanged."""
+    (the paper's perturbation test, docs/model.md), everything else unchanged."""
     x, phi_d = apex_to_state(perturb_apex(jnp.asarray(z_apex, jnp.float64), fraction))
     return x, phi_d
 
