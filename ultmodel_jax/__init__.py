@@ -24,3 +24,29 @@ from .starts import PAPER_STATES as PAPER_STATES  # noqa: E402
 from .starts import start_state as start_state  # noqa: E402
 
 __version__ = "0.1.0"
+
+# The main function of each job, reachable from the package. Imported on first use, so
+# that `import ultmodel_jax` stays light (sweeps bring xarray, tuning optax).
+_LAZY = {
+    "steps_to_fall": "sweep", "open_sweep": "sweep",
+    "find_limit_cycle": "cycles", "find_cycles": "cycles", "LimitCycle": "cycles",
+    "cycle_sensitivity": "cycles", "continue_cycle": "cycles", "continue_grid": "cycles",
+    "tune_gains": "tuning", "Objective": "tuning", "perturbed_survival": "tuning",
+    "screen_gains": "screen", "screen_and_tune": "screen",
+    "apex_map": "return_maps", "touchdown_map": "return_maps",
+    "liftoff_map": "return_maps", "return_map": "return_maps",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'ultmodel_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY))

@@ -629,7 +629,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="save progress at least every this many seconds (default 10)")
     sw.add_argument("--solver", choices=SWEEP_SOLVERS, default="Dopri8",
                     help="diffrax solver of the sweep engine, default Dopri8 (about 2x "
-                         "faster than Tsit5 at rtol 1e-9, and as accurate; README)")
+                         "faster than Tsit5 at rtol 1e-9, and as accurate; "
+                         "docs/solvers.md)")
     sw.add_argument("--rtol", type=float, default=1e-9,
                     help="relative tolerance, default 1e-9 (the paper's)")
     sw.add_argument("--atol", type=float, default=1e-10,

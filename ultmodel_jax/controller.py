@@ -1,4 +1,4 @@
-"""The paper's phase-switching controller (spec section 4, assumption A2)."""
+"""The paper's phase-switching controller (docs/model.md, controller, assumption A2)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""Geometry, forces and equations of motion (spec sections 2-3).
+"""Geometry, forces and equations of motion (docs/model.md: geometry, equations of motion).
 
-State order (spec section 1): `x = [x_c, y_c, x_f, y_f, theta, xd_c, yd_c, xd_f, yd_f,
+State order (docs/model.md): `x = [x_c, y_c, x_f, y_f, theta, xd_c, yd_c, xd_f, yd_f,
 thetad]`; `theta` is the trunk inclination from the vertical, positive = forward lean.
 """
 
@@ -104,7 +104,7 @@ def vpp_vector(x, params: Params):
 def spring_force(x, params: Params, xi, stance):
     """Leg force on the trunk (at the hip), $F = k((l_0+\\xi)/l - 1)\\,r_l$.
 
-    In flight the optional damper adds $-b_{leg}\\,\\dot l\\,r_l/l$ (spec section 4).
+    In flight the optional damper adds $-b_{leg}\\,\\dot l\\,r_l/l$ (docs/model.md).
     """
     r = leg_vector(x, params)
     l = norm(r)
@@ -121,7 +121,7 @@ def torque_force(x, params: Params, tau):
 
 
 def equations_of_motion(x, params: Params, tau, xi, stance):
-    """$\\dot x$ for given controls $(\\tau, \\xi)$ (spec section 3).
+    """$\\dot x$ for given controls $(\\tau, \\xi)$ (docs/model.md, equations of motion).
 
     - trunk: $m_c \\ddot r_c = F - F_\\tau + m_c g$
     - foot, flight: $m_f \\ddot r_f = -F + F_\\tau + m_f g$; stance: $\\dot r_f = 0$

@@ -1,4 +1,4 @@
-"""Hybrid transitions (spec section 5): event functions, resets and discrete checks.
+"""Hybrid transitions (docs/model.md): event functions, resets and discrete checks.
 
 Every event function reads the phase from `args` so that a single `diffrax.Event`
 serves lanes in flight and in stance alike; a function that does not apply in the

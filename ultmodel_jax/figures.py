@@ -33,7 +33,7 @@ from .results import Result  # noqa: E402
 from .return_maps import apex_to_state  # noqa: E402
 from .starts import PAPER_STATES  # noqa: E402
 
-#: the stable cycle found by this project (README "A stable gait"), as a Newton guess
+#: the stable cycle found by this project (docs/cycles.md), as a Newton guess
 STABLE_PARAMS = {"c": 3800.0, "d_vpp": 0.1}
 STABLE_SETPOINT = (2.5, 0.05)
 STABLE_GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]

@@ -1,6 +1,6 @@
 """The hybrid gait cycle as a state machine: one call of `advance` = one segment.
 
-Segments end in a transition, each followed by its reset and checks (spec section 5):
+Segments end in a transition, each followed by its reset and checks (docs/model.md):
 
 - touchdown (flight): plastic impact (foot velocity -> 0), angle-of-attack law
   $\\varphi_d \\leftarrow \\varphi_0 + K(\\dot x_c^{des} - \\dot x_c)$, phase -> stance;
@@ -31,7 +31,7 @@ KIND_NONE, KIND_TOUCHDOWN, KIND_LIFTOFF, KIND_APEX = 0, 1, 2, 3
 class HybridState(eqx.Module):
     """Everything the gait cycle carries from one segment to the next."""
 
-    x: jnp.ndarray  # (10,) state, spec section 1 order
+    x: jnp.ndarray  # (10,) state, in STATE_NAMES order
     t: jnp.ndarray  # s, time since the start of the simulation
     phi_d: jnp.ndarray  # rad, desired angle of attack of the current/next swing
     stance: jnp.ndarray  # bool, True in stance

@@ -1,4 +1,4 @@
-"""Model parameters, controller set-points and fall thresholds (spec sections 1, 4, 5).
+"""Model parameters, controller set-points and fall thresholds (docs/model.md).
 
 Every number is an array leaf of an `eqx.Module` pytree: it can be swept, vmapped and
 differentiated, and a new value never recompiles. Choices (solver, step budgets) are
@@ -24,7 +24,7 @@ class Params(eqx.Module):
     """Body and controller parameters of the ULT-model (Table I of the paper).
 
     Units are SI; angles in radians (`phi0` defaults to 70 deg = 1.2217 rad).
-    `b_leg` is the optional swing-leg damper of spec section 4 (0 = the paper's model).
+    `b_leg` is the optional swing-leg damper of docs/model.md (0 = the paper's model).
     """
 
     m_c: jax.Array = eqx.field(converter=_f64, default=80.0)  # kg, trunk mass
@@ -51,7 +51,7 @@ class Setpoints(eqx.Module):
 
 
 class Thresholds(eqx.Module):
-    """Fall conditions of spec section 5 (each one is a parameter)."""
+    """Fall conditions of docs/model.md, transitions and falls (each one is a parameter)."""
 
     y_c_min: jax.Array = eqx.field(converter=_f64, default=0.5)  # m, lowest trunk CoM
     theta_max: jax.Array = eqx.field(converter=_f64, default=1.2)  # rad, |theta| limit

@@ -4,15 +4,16 @@ tableaus and dense output.
 `diffrax`'s explicit RK solvers build their stages with a scan and tensor contractions;
 under a wide `vmap` on the CPU those become many tiny batched matrix products (about
 1.2 us per lane-step measured here for Tsit5). This step spells the stage combinations
-out as plain elementwise arithmetic on the same coefficients (`solver.tableau`), so XLA
-fuses a lane-step into a few loops; an optimisation barrier after each vector-field
-evaluation keeps XLA from fusing a stage into every later stage that reads it (which
-evaluates the vector field again there). Its dense output is the solver's own
-`interpolation_cls`.
+out as plain elementwise arithmetic on the same coefficients (diffrax's class-level
+tableau, read by `tableau(solver)`), so XLA fuses a lane-step into a few loops. Each
+stage's input and vector-field value go through `jax.lax.optimization_barrier`, meant
+to keep XLA from fusing a stage into every later stage that reads it; XLA:CPU removes
+the barriers from the compiled program (docs/developer.md). Its dense output is the
+solver's own `interpolation_cls`.
 
 Supported: diffrax's explicit RK solvers whose tableau is first-same-as-last with the
 last stage at the solution: `Tsit5` and `Dopri5` are tested against `simulate`; `Dopri8` was
-measured (README); others of that form (e.g. `Bosh3`) are accepted but untested.
+measured (docs/solvers.md); others of that form (e.g. `Bosh3`) are accepted but untested.
 """
 
 from __future__ import annotations

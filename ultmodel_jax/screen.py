@@ -2,7 +2,7 @@
 
 Gradient tuning (`tuning.tune_gains`) follows one cycle family from where it starts.
 From the paper's cycle at (5.0, 0.087) that family folds (a multiplier reaches +1)
-before it is stable (README, "Gain tuning"). The screen looks elsewhere:
+before it is stable (docs/tuning.md). The screen looks elsewhere:
 
 1. `screen_gains` draws `n_samples` gain sets from a box (a Latin hypercube, log scale
    for the positive gains) and simulates each from a few upright starts

@@ -1,6 +1,6 @@
 """`simulate`: up to N steps of the hybrid gait cycle from a flight state.
 
-A step runs from one touchdown to the next (spec section 6): step `i` is touchdown `i`,
+A step runs from one touchdown to the next (docs/model.md): step `i` is touchdown `i`,
 lift-off `i`, apex `i` (if the flight has one) and touchdown `i + 1`.
 """
 
@@ -175,9 +175,9 @@ def simulate(
 ) -> Simulation:
     """Simulate up to `n_steps` steps of the ULT-model from the flight state `x0`.
 
-    `x0` is the 10-vector of spec section 1 (`[x_c, y_c, x_f, y_f, theta, xd_c, yd_c,
+    `x0` is the 10-vector in `STATE_NAMES` order (`[x_c, y_c, x_f, y_f, theta, xd_c, yd_c,
     xd_f, yd_f, thetad]`), in flight. `phi_d0` is the first swing's desired angle of
-    attack (default: the touchdown law at `x0`, spec section 4). Falls and solver
+    attack (default: the touchdown law at `x0`, docs/model.md, controller). Falls and solver
     failures are returned as result codes, never raised. Traceable: under `jit` or
     `vmap` pass arrays; the checks of bad input run only on concrete values.
     """

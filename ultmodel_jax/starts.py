@@ -8,7 +8,7 @@ import numpy as np
 from . import controller as ctl
 from .params import Params, Setpoints
 
-# The paper's Fig. "eigen" fixed points (spec section 7), state order of spec section 1,
+# The paper's Fig. "eigen" fixed points (docs/model.md) in STATE_NAMES order,
 # with the set-points (xd_c_des, l0_des) they were published for.
 PAPER_STATES = {
     "diamond": (

@@ -1,4 +1,4 @@
-"""Steps-to-fall maps (spec section 6) over grids of parameters, set-points and start
+"""Steps-to-fall maps (docs/model.md) over grids of parameters, set-points and start
 offsets: the project's main job.
 
 `steps_to_fall(axes, ...)` builds one cell per grid point and runs all cells through
@@ -17,7 +17,7 @@ Solver: `opts.solver` may be any of diffrax's first-same-as-last explicit RK sol
 1e-9, atol 1e-10). It takes about 6x fewer steps per hop than Tsit5 and runs the
 benchmark's sweep about 2x faster; with the engine's event polish (`engine`), its last
 apex states on the benchmark's basin map track SciPy's DOP853 at rtol 1e-12 to 4.3e-8
-after 100 steps (Tsit5 at the same tolerances: 1.5e-7; README, "Solver choice").
+after 100 steps (Tsit5 at the same tolerances: 1.5e-7; docs/solvers.md).
 `simulate` keeps Tsit5 (there diffrax locates events on the dense interpolant, which
 for Dopri8 is the less accurate choice).
 """
