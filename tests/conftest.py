@@ -1,4 +1,6 @@
-"""Shared helpers. Importing ultmodel_jax enables float64 (checked in test_params)."""
+"""The test run's environment: one compilation cache for the whole run, XLA flags, float64
+(importing ultmodel_jax enables it; checked in test_params). Shared helpers are in
+`helpers.py`."""
 
 import atexit
 import os
@@ -12,10 +14,9 @@ import tempfile
 # The engine's program cache (`ultmodel_jax.compile_cache`) lives beside it, so that the
 # command-line sweeps the tests start load the programs the tests compiled (same
 # XLA_FLAGS: one CPU device, and a vector width given, so that the CLI keeps it). The
-# width is XLA's default, 256. With the CLI's 512 here the suite took 2349 s (before,
-# about 1000 s), and most of the increase was in tests the sweep engine does not enter
-# (the tuning gradient check 461 s, the two long notebooks 504-516 s, the figures 399 s;
-# before: 209-263 s), which points to the width (not measured apart).
+# width is XLA's default, 256. (With the CLI's 512 the suite took 2349 s locally, with
+# 256 2708 s on CI, against about 1000 s on an earlier, faster day: the increase came
+# from the machine, which ran about 4x slower that day, not from the width.)
 if "ULTMODEL_CACHE_DIR" not in os.environ:  # this process owns it (pytest-xdist's
     # workers inherit it from the controlling process): removed when the run ends
     os.environ["ULTMODEL_CACHE_DIR"] = tempfile.mkdtemp(prefix="ultmodel-jax-cache-")
@@ -27,31 +28,11 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1 "
 os.environ.pop("ULTMODEL_NO_CACHE", None)
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 import ultmodel_jax  # noqa: F401, E402  (enables x64 before any test builds arrays)
 from ultmodel_jax import compile_cache  # noqa: E402
 
 compile_cache.configure(os.environ["ULTMODEL_CACHE_DIR"])
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-from ultmodel_jax.simulation import event_list  # noqa: F401, E402  (shared helper)
 
 sys.path.insert(0, os.path.dirname(__file__))
-
-# A start that hops several steps before it falls, at c = 3800 Nm/rad and
-# (xd_c_des, l0_des) = (2.5, 0.05): found by a random search of starts around the
-# upright start (it completes 4 steps, then moves backwards at a touchdown).
-MULTI_STEP_START = np.array([0.0, 1.06860388, 0.32491914, 0.05, 0.18930624, 1.86269904,
-                             0.0, 1.86269904, 0.0, -1.13173128])
-
-
-
-def strict_json(text):
-    """Parse a command's `--json` output as strict JSON: the NaN and Infinity tokens
-    that Python's `json` writes for non-finite floats are refused."""
-    import json
-
-    def refuse(token):
-        raise ValueError(f"non-JSON token {token} in a command's JSON output")
-
-    return json.loads(text, parse_constant=refuse)

@@ -7,15 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import strict_json
-
-from ultmodel_jax.cli import main
-
-
-def run_cli(args, capsys):
-    code = main(args)
-    out = capsys.readouterr()
-    return code, out.out, out.err
+from helpers import run_cli, strict_json
 
 
 def test_simulate_json_schema(capsys):

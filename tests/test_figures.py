@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import strict_json
+from helpers import strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax.cli import main

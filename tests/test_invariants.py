@@ -45,7 +45,8 @@ def test_flight_momentum_conserved_without_gravity(b_leg):
     phi_d = 1.3
 
     def f(t, x, args):
-        return ctl.vector_field(t, x, (p, s, phi_d, jnp.asarray(False)))
+        return ctl.vector_field(t, x, ctl.SegmentArgs(p, s, phi_d, jnp.asarray(False),
+                                                      jnp.asarray(False)))
 
     ys = _integrate(f, x0, 0.3)
     taus = [float(ctl.swing_torque(y, p, phi_d)) for y in ys]

@@ -8,7 +8,7 @@ and the same sequence of events and the same final result.
 
 import numpy as np
 import pytest
-from conftest import MULTI_STEP_START, event_list
+from helpers import MULTI_STEP_START, event_list
 from reference_model import RefParams, simulate_ref
 
 import ultmodel_jax as u

@@ -5,7 +5,7 @@ exactly."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import MULTI_STEP_START
+from helpers import MULTI_STEP_START
 
 import ultmodel_jax as u
 from ultmodel_jax import return_maps as rm

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import TUNED
 
 import ultmodel_jax as u
 from ultmodel_jax import screen as sc
@@ -16,10 +17,9 @@ from ultmodel_jax.solver import SolverOptions
 from ultmodel_jax.starts import upright_start
 
 S = u.Setpoints(5.0, 0.087)
-# a stable gait at the paper's operating point (5.0, 0.087), found by `ultmodel tune`
-# (screen, then gradient tuning; README "Gain tuning"): max|lambda| 0.815, 5.09 m/s
-TUNED = {"c": 1776.118, "b": 104.6454, "K": 0.171497, "phi0": 1.301825,
-         "d_vpp": 0.16170, "delta": 0.554725, "b_leg": 640.6224}
+# `TUNED`: a stable gait at the paper's operating point (5.0, 0.087), found by
+# `ultmodel tune` (screen, then gradient tuning; docs/tuning.md): max|lambda| 0.815,
+# 5.09 m/s
 
 
 def test_samples_are_a_latin_hypercube():

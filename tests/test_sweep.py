@@ -23,7 +23,7 @@ import sys
 import diffrax
 import numpy as np
 import pytest
-from conftest import MULTI_STEP_START, strict_json
+from helpers import MULTI_STEP_START, strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax.results import Result

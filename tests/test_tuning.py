@@ -19,7 +19,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import strict_json
+from helpers import strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax import tuning as tn
@@ -77,20 +77,20 @@ def test_objective_gradient_matches_finite_differences(cycle):
     prob = tn.make_problem(P, S, gains=GAINS, objective=OB_ALL)
     u0 = np.zeros(len(GAINS))
     aux, grad, dz = tn._value_and_grad(prob, jnp.asarray(u0), jnp.asarray(cycle.z))
-    assert float(aux["residual"]) <= 1e-10
-    assert np.isfinite(float(aux["contraction"]))
-    assert float(aux["liftoff_acceleration"]) > 0
-    assert np.isfinite(float(aux["fold"]))
+    assert float(aux.residual) <= 1e-10
+    assert np.isfinite(float(aux.contraction))
+    assert float(aux.liftoff_acceleration) > 0
+    assert np.isfinite(float(aux.fold))
     # the parts are what they claim: radius bound and speed of the cycle
-    rho = np.max(np.abs(np.linalg.eigvals(np.asarray(aux["jacobian"]))))
-    assert rho <= float(aux["gelfand"]) <= 1.5 * rho
+    rho = np.max(np.abs(np.linalg.eigvals(np.asarray(aux.jacobian))))
+    assert rho <= float(aux.gelfand) <= 1.5 * rho
     assert rho == pytest.approx(cycle.spectral_radius, rel=1e-8)
 
     def obj(uu):  # (the same compiled program; its aux holds the objective value)
-        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0]["total"]
+        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0].total
 
     def zstar(uu):
-        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0]["z"]
+        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0].z
 
     h = 1e-4
     n_programs = tn._value_and_grad._cached._cache_size()
@@ -198,7 +198,7 @@ def test_objective_parse_errors(text, match):
 def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
     # here, not in test_screen.py: it tunes with this file's program (GAINS, OB_ALL),
     # compiled once per test process
-    from test_screen import TUNED
+    from helpers import TUNED
 
     from ultmodel_jax import screen as sc
 
@@ -230,7 +230,7 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
 def test_tune_cli_json(capsys):
     # here, not in test_cli.py: `ultmodel tune` runs in this process with this file's
     # program (GAINS, OB_ALL), compiled once per test process
-    from test_cli import run_cli
+    from helpers import run_cli
 
     from ultmodel_jax.figures import STABLE_GUESS
 

@@ -31,7 +31,7 @@ _LAZY = {
     "steps_to_fall": "sweep", "open_sweep": "sweep",
     "find_limit_cycle": "cycles", "find_cycles": "cycles", "LimitCycle": "cycles",
     "cycle_sensitivity": "cycles", "continue_cycle": "cycles", "continue_grid": "cycles",
-    "tune_gains": "tuning", "Objective": "tuning", "perturbed_survival": "tuning",
+    "tune_gains": "tuning", "Objective": "tuning", "perturbed_survival": "perturbation",
     "screen_gains": "screen", "screen_and_tune": "screen",
     "apex_map": "return_maps", "touchdown_map": "return_maps",
     "liftoff_map": "return_maps", "return_map": "return_maps",

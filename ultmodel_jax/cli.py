@@ -417,88 +417,54 @@ def cmd_fixed_point(args):
     return 0
 
 
+def _cli_names(msg: str) -> str:
+    """A pipeline's message in the command line's words (its option names)."""
+    for lib, cli in (("screen_candidates must", "--screen-candidates must"),
+                     ("screen must", "--screen must"), ("without z0", "without --z0"),
+                     ("give z0", "give --z0"), ("or run no screen", "or give --screen 0"),
+                     ("or no screen", "or --screen 0"),
+                     ("the tuned gains name", "--gains names")):
+        msg = msg.replace(lib, cli)
+    return msg
+
+
 def cmd_tune(args):
-    from .cycles import find_cycles
-    from .screen import DEFAULT_BOX
-    from .tuning import Objective, check_gain_names, survival_check, tune_gains
+    from .pipelines import NoCycleError, tune_gait
+    from .tuning import Objective
 
     p, s, t = _model(args)
     gains = tuple(g.strip() for g in args.gains.split(",") if g.strip())
-    if args.screen < 0:
-        raise CLIError(f"--screen must be >= 0 gain sets, got {args.screen}")
-    if args.screen and args.section != "apex":
-        raise CLIError("--screen runs on the apex section; use --section apex or "
-                       "--screen 0")
-    if args.screen_candidates < 1:
-        raise CLIError(f"--screen-candidates must be >= 1, got {args.screen_candidates}")
-    screen = None
+
+    def progress(st):
+        if not args.json:
+            print(f"  {st.iteration:4d} {st.reason:40.40s} objective "
+                  f"{st.objective:9.4f}  max|lambda| {st.spectral_radius:7.4f}  "
+                  f"speed {st.speed:6.3f}", flush=True)
+
     try:
-        gains = check_gain_names(gains)  # before the screen runs, not after it
-        if args.screen and not any(g in DEFAULT_BOX for g in gains):
-            raise CLIError(f"--screen varies gains of {', '.join(DEFAULT_BOX)}; --gains "
-                           f"names none of them (or give --screen 0)")
         objective = Objective.parse(args.objective, perturbation=args.perturbation)
-        if args.z0 is not None:
-            z0 = _z0(args)
+        z0 = _z0(args) if args.z0 is not None else None
+        if args.screen > 0 and not args.json:
+            print(f"screening {args.screen} gain sets (4 upright starts each, 100 "
+                  f"steps), then tuning from the best cycles ...", flush=True)
+        job = tune_gait(p, s, t, gains=gains, objective=objective, section=args.section,
+                        z0=z0, n_starts=args.starts, seed=args.seed, screen=args.screen,
+                        screen_candidates=args.screen_candidates,
+                        check_steps=args.check_steps, perturbation=args.perturbation,
+                        iterations=args.iterations, max_iterations=args.max_iterations,
+                        learning_rate=args.learning_rate,
+                        target_radius=args.target_radius, progress=progress,
+                        screen_progress=not args.json)
+    except NoCycleError as e:  # no result (exit 3), said plainly
+        msg = _cli_names(str(e))
+        if args.json:
+            print(dumps({"result": "no_cycle_found", "message": msg}))
         else:
-            if args.section != "apex":
-                raise CLIError("without --z0 the cycle search runs on the apex section; "
-                               "give --z0 for the touchdown and lift-off sections")
-            found = find_cycles(p, s, t, n_starts=args.starts, seed=args.seed)
-            if not found:
-                raise CLIError(f"no cycle found at xd_c_des={float(s.xd_c_des)}, "
-                               f"l0_des={float(s.l0_des)} by {args.starts} starts; "
-                               f"give --z0")
-            z0 = found[0].z  # the least unstable
-
-        def progress(st):
-            if not args.json:
-                print(f"  {st.iteration:4d} {st.reason:40.40s} objective "
-                      f"{st.objective:9.4f}  max|lambda| {st.spectral_radius:7.4f}  "
-                      f"speed {st.speed:6.3f}", flush=True)
-
-        if args.screen:
-            from .cycles import find_limit_cycle
-            from .screen import screen_and_tune
-            from .tuning import cycle_speed
-
-            c0 = find_limit_cycle(p, s, t, z0=z0)
-            if c0.result.label != "converged":
-                raise CLIError(f"no cycle at the given gains from z0 ({c0.result.label})")
-            v0 = cycle_speed(c0.z, p, s, t)
-            if not args.json:
-                print(f"screening {args.screen} gain sets (4 upright starts each, 100 "
-                      f"steps), then tuning from the best cycles ...", flush=True)
-            res, screen = screen_and_tune(
-                p, s, t, gains=gains, objective=objective, before=(c0, v0),
-                n_samples=args.screen, seed=args.seed,
-                candidates=args.screen_candidates, check_steps=args.check_steps,
-                perturbation=args.perturbation, progress=not args.json,
-                tune_progress=progress, iterations=args.iterations,
-                max_iterations=args.max_iterations, learning_rate=args.learning_rate,
-                target_radius=args.target_radius)
-            if res is None:
-                raise CLIError(f"the screen of {args.screen} gain sets found no cycle to "
-                               f"tune from ({screen['survivors']} survivors); try a larger "
-                               f"--screen or another --seed")
-        else:
-            res = tune_gains(p, s, t, z0=z0, gains=gains, objective=objective,
-                             section=args.section, iterations=args.iterations,
-                             max_iterations=args.max_iterations,
-                             learning_rate=args.learning_rate,
-                             target_radius=args.target_radius, progress=progress)
+            print(f"ultmodel tune: {msg}", file=sys.stderr)
+        return EXIT_NO_RESULT
     except ValueError as e:
-        raise CLIError(str(e)) from None
-    out = res.as_json()
-    if screen is not None:
-        out["screen"] = screen
-    if args.check_steps > 0 and args.section == "apex":
-        out["check"] = {
-            "perturbation": args.perturbation, "n_steps": args.check_steps,
-            "before": survival_check(res.cycle_before.z, p, s, t,
-                                     fraction=args.perturbation, n_steps=args.check_steps),
-            "after": survival_check(res.cycle_after.z, res.params, res.setpoints, t,
-                                    fraction=args.perturbation, n_steps=args.check_steps)}
+        raise CLIError(_cli_names(str(e))) from None
+    res, screen, out = job.result, job.screen, job.as_json()
     if args.json:
         print(dumps(out))
     else:
@@ -507,10 +473,10 @@ def cmd_tune(args):
             print(f"screen: {screen['survivors']} of {screen['n_samples']} gain sets "
                   f"survived, {screen['cycles']} cycles; tuned from set {st['index']} "
                   f"(max|lambda| {st['spectral_radius']:.4f}, speed {st['speed']:.3f})")
-        print(f"tuned {', '.join(gains)} on the {args.section} section: "
+        print(f"tuned {', '.join(res.names)} on the {args.section} section: "
               f"{out['stop_reason']} after {out['iterations']} steps "
               f"({out['rejected_steps']} rejected), {out['seconds']:.0f} s")
-        for n in gains:
+        for n in res.names:
             print(f"  {n:8s} {out['gains_before'][n]:12.5g} -> "
                   f"{out['gains_after'][n]:12.5g}")
         print(f"max |lambda| {out['spectral_radius_before']:.4f} -> "

@@ -2,13 +2,31 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from . import dynamics as dyn
-from .params import Params, Setpoints
+from .dynamics import LIBRARY
+from .params import Params, Setpoints, Thresholds
 
 
-def stance_torque(x, params: Params):
+class SegmentArgs(eqx.Module):
+    """The `args` of a segment solve, read by `vector_field` and the event functions.
+
+    `stance` and `apex_enabled` are boolean arrays, so that lanes in different phases
+    share one program; `trig` (static) picks the sin/cos/atan2 implementation
+    (`dynamics.LIBRARY` or `dynamics.POLYNOMIAL`)."""
+
+    params: Params
+    setpoints: Setpoints
+    phi_d: jnp.ndarray
+    stance: jnp.ndarray
+    apex_enabled: jnp.ndarray
+    thresholds: Thresholds | None = None
+    trig: str = eqx.field(static=True, default=LIBRARY)
+
+
+def stance_torque(x, params: Params, trig: str = LIBRARY):
     """VPP torque, $\\tau = |F|\\,l\\tan\\gamma$ with the sign that makes $F - F_\\tau$
     parallel to $r_{VPP}$.
 
@@ -16,24 +34,25 @@ def stance_torque(x, params: Params):
     equal to $|F|\\,l\\,(r_{VPP}\\times r_l)/(r_{VPP}\\cdot r_l)$ whenever the leg is
     compressed ($f > 0$, always so in stance).
     """
-    r = dyn.leg_vector(x, params)
+    r = dyn.leg_vector(x, params, trig)
     l2 = r[0] ** 2 + r[1] ** 2
     f = params.k * (params.l0 / jnp.sqrt(l2) - 1.0)
-    rv = dyn.vpp_vector(x, params)
+    rv = dyn.vpp_vector(x, params, trig)
     return f * l2 * dyn.cross(rv, r) / dyn.dot(rv, r)
 
 
-def swing_torque(x, params: Params, phi_d):
+def swing_torque(x, params: Params, phi_d, trig: str = LIBRARY):
     """$\\tau = c(\\varphi_d - \\varphi) - b\\dot\\varphi$."""
-    return params.c * (phi_d - dyn.leg_angle(x, params)) - params.b * dyn.leg_angle_rate(
-        x, params
-    )
+    return (params.c * (phi_d - dyn.leg_angle(x, params, trig))
+            - params.b * dyn.leg_angle_rate(x, params, trig))
 
 
-def controls(x, params: Params, setpoints: Setpoints, phi_d, stance):
+def controls(x, params: Params, setpoints: Setpoints, phi_d, stance,
+             trig: str = LIBRARY):
     """$u = (\\tau, \\xi)$: VPP torque and $\\xi = 0$ in stance; swing law and
     $\\xi = -l_0^{des}$ in flight."""
-    tau = jnp.where(stance, stance_torque(x, params), swing_torque(x, params, phi_d))
+    tau = jnp.where(stance, stance_torque(x, params, trig),
+                    swing_torque(x, params, phi_d, trig))
     xi = jnp.where(stance, 0.0, -setpoints.l0_des)
     return tau, xi
 
@@ -44,12 +63,9 @@ def angle_of_attack(xd_c, params: Params, setpoints: Setpoints):
     return params.phi0 + params.K * (setpoints.xd_c_des - xd_c)
 
 
-def vector_field(t, x, args):
-    """Closed-loop hybrid vector field; `args = (params, setpoints, phi_d, stance)`.
-
-    `stance` is a boolean array so that lanes in different phases share one program.
-    """
+def vector_field(t, x, args: SegmentArgs):
+    """Closed-loop hybrid vector field of a segment (`args`: `SegmentArgs`)."""
     del t
-    params, setpoints, phi_d, stance = args[:4]
-    tau, xi = controls(x, params, setpoints, phi_d, stance)
-    return dyn.equations_of_motion(x, params, tau, xi, stance)
+    a = args
+    tau, xi = controls(x, a.params, a.setpoints, a.phi_d, a.stance, a.trig)
+    return dyn.equations_of_motion(x, a.params, tau, xi, a.stance, a.trig)

@@ -24,10 +24,17 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .params import PARAM_NAMES, SETPOINT_NAMES, Params, Setpoints, Thresholds
+from .params import (
+    PARAM_NAMES,
+    SETPOINT_NAMES,
+    Params,
+    Setpoints,
+    Thresholds,
+    with_values,
+)
 from .results import Result
 from .return_maps import SECTIONS, return_map, to_section
-from .solver import SolverOptions
+from .solver import SolverOptions, with_defaults
 
 #: number of multipliers that are structurally zero on each section (the touchdown
 #: impact forgets the foot's velocity and height: 3 on the apex section; the other two
@@ -55,13 +62,6 @@ class FixedPoint(eqx.Module):
     map_result: jnp.ndarray  # Result of the map at z
     converged: jnp.ndarray  # bool: residual <= tol and the map completed
     period: jnp.ndarray  # s, time from section to section
-
-
-def _defaults(params, setpoints, thresholds, opts):
-    return (Params() if params is None else params,
-            Setpoints() if setpoints is None else setpoints,
-            Thresholds() if thresholds is None else thresholds,
-            SolverOptions() if opts is None else opts)
 
 
 def _newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps):
@@ -95,7 +95,7 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
                        opts: SolverOptions | None = None, tol: float = 1e-11,
                        max_steps: int = 30) -> FixedPoint:
     """Solve `P(z) = z` by Newton from `z0` (converged: `|P(z) - z| <= 10 tol`)."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     return _newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps)
 
 
@@ -186,7 +186,7 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
     cycle carried there by one step, then Newton there); when no start converged, a
     result `NO_CYCLE_FOUND` with NaN numbers and `failures` (why the starts failed).
     Converged means `|P(z) - z| <= 10 tol` (default 1e-10)."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if section not in SECTIONS:
         raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
     if z0 is not None:
@@ -239,12 +239,11 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
 
 
 def _replace(params, setpoints, name, value):
-    if name in PARAM_NAMES:
-        return dataclasses.replace(params, **{name: value}), setpoints
-    if name in SETPOINT_NAMES:
-        return params, dataclasses.replace(setpoints, **{name: value})
-    raise ValueError(f"unknown parameter {name!r}; allowed: "
-                     f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
+    """`(params, setpoints)` with `name` (a parameter or set-point) set to `value`."""
+    if name not in PARAM_NAMES + SETPOINT_NAMES:
+        raise ValueError(f"unknown parameter {name!r}; allowed: "
+                         f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
+    return with_values(params, setpoints, **{name: value})[:2]
 
 
 def _param_map(name, params, setpoints, thresholds, section, opts):
@@ -286,7 +285,7 @@ def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None
     cycle.multipliers), "dspectral_radius": d max|lambda| / dp}`. Eigenvalue
     derivatives use `dlambda = u^H dDP v / (u^H v)` (left/right eigenvectors), valid for
     simple eigenvalues."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if cycle.result != CycleResult.CONVERGED:
         raise ValueError("cycle_sensitivity needs a converged cycle")
     p0 = {**{n: params for n in PARAM_NAMES}, **{n: setpoints for n in SETPOINT_NAMES}}
@@ -329,7 +328,7 @@ def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None =
     Newton. A step whose Newton fails is halved (up to `max_halvings` times); the
     continuation stops at the first value it cannot reach. Returns one `LimitCycle`
     per value reached (the last one not converged if it stopped)."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if name not in PARAM_NAMES + SETPOINT_NAMES:
         raise ValueError(f"unknown parameter {name!r}; allowed: "
                          f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
@@ -384,7 +383,7 @@ def continue_grid(cycle: LimitCycle, xd_values, l0_values, params: Params | None
     `period` and the fixed point `z` (section coordinates)."""
     import xarray as xr
 
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if cycle.result != CycleResult.CONVERGED:
         raise ValueError("continue_grid needs a converged cycle")
     xs = np.asarray(xd_values, float)
@@ -478,7 +477,7 @@ def find_cycles(params: Params | None = None, setpoints: Setpoints | None = None
     """All distinct converged apex cycles a vmapped multi-start Newton finds from
     `n_starts` wide random guesses (plus any given `guesses`), sorted by spectral
     radius (may be empty)."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     return _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_steps,
                    opts)[0]
 
@@ -487,7 +486,7 @@ def _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_ste
     """`(cycles, failures)`: `find_cycles`' list, and the starts that did not converge
     counted by why (the map's result label at the last iterate, or
     "newton_not_converged")."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     Z0 = _wide_guesses(n_starts, params, setpoints, np.random.default_rng(seed))
     if len(guesses):
         Z0 = np.concatenate([np.asarray(guesses, float).reshape(-1, 9), Z0])

@@ -99,8 +99,12 @@ class Lane(eqx.Module):
     apex_phi_d: jnp.ndarray
 
 
+#: the engine's sin/cos/atan2: the polynomials vectorise (see `dynamics.POLYNOMIAL`)
+TRIG = dyn.POLYNOMIAL
+
+
 def _args(hs: HybridState, p, s, th):
-    return ev.segment_args(p, s, hs.phi_d, hs.stance, hs.apex_enabled, th)
+    return ev.segment_args(p, s, hs.phi_d, hs.stance, hs.apex_enabled, th, TRIG)
 
 
 def _event_values(t, x, args):
@@ -123,7 +127,7 @@ def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[j], tree)  # noqa: E731
     p, s, th = take(cells.params), take(cells.setpoints), take(cells.thresholds)
     x0, phi0 = cells.x0[j], cells.phi_d0[j]
-    hs = start_check(flight_start(x0, 0.0, phi0), p, th)
+    hs = start_check(flight_start(x0, 0.0, phi0), p, th, TRIG)
     args = _args(hs, p, s, th)
     # A fixed small first step (the controller grows it by up to 10x per step); cheaper
     # than diffrax's initial-step selection.
@@ -282,7 +286,7 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
     t_tr = jnp.where(trig, t_ev, st["t1"])
     x_tr = jnp.where(trig, x_ev, st["y1"])
     new_hs, kind = apply_transition(hs, x_tr, t_tr, event, st["failure"], L.params,
-                                    L.setpoints, L.thresholds)
+                                    L.setpoints, L.thresholds, TRIG)
     n_td = L.n_td + (kind == KIND_TOUCHDOWN).astype(jnp.int32)
     new_hs = eqx.tree_at(lambda h: h.done, new_hs, new_hs.done | (n_td == n_steps + 1))
     is_apex = (kind == KIND_APEX) & (L.n_td >= 1)
@@ -410,9 +414,8 @@ def pool_init(cells: Cells, n_lanes: int, opts: SolverOptions, event_slots=None,
               event_batch=None) -> Pool:
     """A pool of `n_lanes` idle lanes for cells shaped like `cells`."""
     lane_layout, _ = _layouts(cells, n_lanes, opts)
-    with dyn.vectorised_trig():
-        lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
-            jnp.full((n_lanes,), -1, jnp.int32))
+    lanes = jax.vmap(lambda i: _init_lane(cells, i, opts))(
+        jnp.full((n_lanes,), -1, jnp.int32))
     zero = jnp.asarray(0, jnp.int64)
     return Pool(lane_layout.pack(lanes), PoolStats(zero, zero, zero, zero))
 
@@ -426,11 +429,10 @@ def pool_advance(pool: Pool, queue: Queue, n_steps, max_iterations, opts: Solver
     flight stay in the returned pool, unchanged, for the next call. Returns
     `(pool, Finished)`. `n_steps` (steps per run) may be traced. A run's arithmetic
     does not depend on its lane, on when its events are handled, or on where the calls
-    stop: the same cell gives the same bits (`tests/test_sweep.py`). Traced with
-    `dynamics.vectorised_trig`."""
-    with dyn.vectorised_trig():
-        return _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots,
-                             event_batch)
+    stop: the same cell gives the same bits (`tests/test_sweep.py`). The model's
+    sin/cos/atan2 are `TRIG`'s."""
+    return _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots,
+                         event_batch)
 
 
 def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,

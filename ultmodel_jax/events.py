@@ -11,6 +11,8 @@ import jax.numpy as jnp
 
 from . import controller as ctl
 from . import dynamics as dyn
+from .controller import SegmentArgs
+from .dynamics import IX, LIBRARY
 from .results import Result
 
 # Indices of the segment-ending events, in the priority order of `EVENT_FNS`.
@@ -18,48 +20,39 @@ EV_NONE = -1
 EV_LIFTOFF, EV_TOUCHDOWN, EV_APEX, EV_TRUNK_LOW, EV_HIP, EV_TILT = range(6)
 
 
-def segment_args(params, setpoints, phi_d, stance, apex_enabled, thresholds):
-    """The `args` of a segment solve (vector field and event functions): the one place
-    that fixes their order; `controller.vector_field` reads the first four."""
-    return (params, setpoints, phi_d, stance, apex_enabled, thresholds)
+def segment_args(params, setpoints, phi_d, stance, apex_enabled, thresholds,
+                 trig: str = LIBRARY) -> SegmentArgs:
+    """The `args` of a segment solve (vector field and event functions)."""
+    return SegmentArgs(params=params, setpoints=setpoints, phi_d=phi_d, stance=stance,
+                       apex_enabled=apex_enabled, thresholds=thresholds, trig=trig)
 
 
-def _unpack(args):
-    params, setpoints, phi_d, stance, apex_enabled, thresholds = args
-    return params, setpoints, phi_d, stance, apex_enabled, thresholds
-
-
-def liftoff_fn(t, y, args, **kw):
+def liftoff_fn(t, y, args: SegmentArgs, **kw):
     """Lift-off: in stance, $l - l_0$ crosses 0 upwards."""
-    params, _, _, stance, _, _ = _unpack(args)
-    return jnp.where(stance, dyn.leg_length(y, params) - params.l0, -1.0)
+    p = args.params
+    return jnp.where(args.stance, dyn.leg_length(y, p, args.trig) - p.l0, -1.0)
 
 
-def touchdown_fn(t, y, args, **kw):
+def touchdown_fn(t, y, args: SegmentArgs, **kw):
     """Touchdown: in flight, $y_f$ crosses 0 downwards."""
-    _, _, _, stance, _, _ = _unpack(args)
-    return jnp.where(stance, 1.0, y[3])
+    return jnp.where(args.stance, 1.0, y[IX["y_f"]])
 
 
-def apex_fn(t, y, args, **kw):
+def apex_fn(t, y, args: SegmentArgs, **kw):
     """Apex: in flight (before this flight's apex), $\\dot y_c$ crosses 0 downwards."""
-    _, _, _, stance, apex_enabled, _ = _unpack(args)
-    return jnp.where(jnp.logical_and(~stance, apex_enabled), y[6], 1.0)
+    return jnp.where(jnp.logical_and(~args.stance, args.apex_enabled), y[IX["yd_c"]], 1.0)
 
 
-def trunk_low_fn(t, y, args, **kw):
-    thresholds = _unpack(args)[5]
-    return y[1] - thresholds.y_c_min
+def trunk_low_fn(t, y, args: SegmentArgs, **kw):
+    return y[IX["y_c"]] - args.thresholds.y_c_min
 
 
-def hip_fn(t, y, args, **kw):
-    params = _unpack(args)[0]
-    return dyn.hip(y, params)[1]
+def hip_fn(t, y, args: SegmentArgs, **kw):
+    return dyn.hip(y, args.params, args.trig)[1]
 
 
-def tilt_fn(t, y, args, **kw):
-    thresholds = _unpack(args)[5]
-    return thresholds.theta_max - jnp.abs(y[4])
+def tilt_fn(t, y, args: SegmentArgs, **kw):
+    return args.thresholds.theta_max - jnp.abs(y[IX["theta"]])
 
 
 EVENT_FNS = [liftoff_fn, touchdown_fn, apex_fn, trunk_low_fn, hip_fn, tilt_fn]
@@ -67,11 +60,11 @@ EVENT_FNS = [liftoff_fn, touchdown_fn, apex_fn, trunk_low_fn, hip_fn, tilt_fn]
 EVENT_DIRECTIONS = [True, False, False, False, False, False]
 
 
-def fall_code(x, params, thresholds):
+def fall_code(x, params, thresholds, trig: str = LIBRARY):
     """Discrete check of the state-based fall conditions (0 where none holds)."""
-    code = jnp.where(jnp.abs(x[4]) > thresholds.theta_max, Result.TRUNK_TILT, 0)
-    code = jnp.where(dyn.hip(x, params)[1] < 0.0, Result.HIP_BELOW_GROUND, code)
-    code = jnp.where(x[1] < thresholds.y_c_min, Result.TRUNK_LOW, code)
+    code = jnp.where(jnp.abs(x[IX["theta"]]) > thresholds.theta_max, Result.TRUNK_TILT, 0)
+    code = jnp.where(dyn.hip(x, params, trig)[1] < 0.0, Result.HIP_BELOW_GROUND, code)
+    code = jnp.where(x[IX["y_c"]] < thresholds.y_c_min, Result.TRUNK_LOW, code)
     return jnp.asarray(code, jnp.int32)
 
 
@@ -80,7 +73,8 @@ def touchdown_reset(x):
     return x.at[7:9].set(0.0)
 
 
-def foot_lift_acceleration(x, params, setpoints, phi_d):
+def foot_lift_acceleration(x, params, setpoints, phi_d, trig: str = LIBRARY):
     """Upward foot acceleration just after lift-off under the swing controller."""
-    f = ctl.vector_field(0.0, x, (params, setpoints, phi_d, jnp.asarray(False)))
-    return f[8]
+    f = ctl.vector_field(0.0, x, segment_args(params, setpoints, phi_d, jnp.asarray(False),
+                                              jnp.asarray(False), None, trig))
+    return f[IX["yd_f"]]

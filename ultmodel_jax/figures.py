@@ -74,7 +74,7 @@ def _apex_start(z):
 
 def _sim_from_apex(z, p, s, n_steps, fraction=0.0):
     """`n_steps` from the apex point `z`, its height lowered by `fraction`."""
-    from .tuning import perturbed_survival
+    from .perturbation import perturbed_survival
 
     return perturbed_survival(z, p, s, fraction=fraction, n_steps=n_steps)
 

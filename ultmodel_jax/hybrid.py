@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from . import controller as ctl
 from . import dynamics as dyn
 from . import events as ev
+from .dynamics import IX, LIBRARY
 from .params import Params, Setpoints, Thresholds
 from .results import Result
 from .solver import SolverOptions, solve_segment
@@ -50,7 +51,7 @@ def flight_start(x, t, phi_d) -> HybridState:
         t=jnp.asarray(t, jnp.float64),
         phi_d=jnp.asarray(phi_d, jnp.float64),
         stance=jnp.asarray(False),
-        apex_enabled=x[6] > 0.0,
+        apex_enabled=x[IX["yd_c"]] > 0.0,
         t_phase_start=jnp.asarray(t, jnp.float64),
         check_min_duration=jnp.asarray(False),
         done=jnp.asarray(False),
@@ -80,10 +81,11 @@ def liftoff_start(x, t, phi_d) -> HybridState:
     return eqx.tree_at(lambda h: h.check_min_duration, hs, jnp.asarray(True))
 
 
-def start_check(hs: HybridState, params: Params, thresholds: Thresholds) -> HybridState:
+def start_check(hs: HybridState, params: Params, thresholds: Thresholds,
+                trig: str = LIBRARY) -> HybridState:
     """Stop at once (with its code) if the start state already meets a fall condition."""
-    code = ev.fall_code(hs.x, params, thresholds)
-    code = jnp.where((~hs.stance) & (hs.x[3] < 0.0), Result.INVALID_START, code)
+    code = ev.fall_code(hs.x, params, thresholds, trig)
+    code = jnp.where((~hs.stance) & (hs.x[IX["y_f"]] < 0.0), Result.INVALID_START, code)
     bad = code != 0
     return eqx.tree_at(
         lambda h: (h.done, h.code),
@@ -109,7 +111,7 @@ def advance(hs: HybridState, params: Params, setpoints: Setpoints,
 
 
 def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
-                     setpoints: Setpoints, thresholds: Thresholds):
+                     setpoints: Setpoints, thresholds: Thresholds, trig: str = LIBRARY):
     """The reset and checks after a segment that ended at `(t, x)` with `event` (an
     index into `events.EVENT_FNS`, or `EV_NONE` at the phase time limit) and `failure`
     (a solver-failure Result code, 0 if none). Shared by `advance` (diffrax
@@ -125,15 +127,15 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
     code = jnp.where(event == ev.EV_NONE,
                      jnp.where(hs.stance, Result.STANCE_TOO_LONG, Result.FLIGHT_TOO_LONG),
                      0)
-    code = jnp.where(is_td & (dyn.leg_length(x, params) >= params.l0),
+    code = jnp.where(is_td & (dyn.leg_length(x, params, trig) >= params.l0),
                      Result.TOUCHDOWN_LEG_EXTENDED, code)
-    code = jnp.where(is_td & (x[5] < 0.0), Result.MOVING_BACKWARDS, code)
+    code = jnp.where(is_td & (x[IX["xd_c"]] < 0.0), Result.MOVING_BACKWARDS, code)
     code = jnp.where(is_td & too_short, Result.FLIGHT_TOO_SHORT, code)
     code = jnp.where(
-        is_lo & (ev.foot_lift_acceleration(x, params, setpoints, hs.phi_d) <= 0.0),
+        is_lo & (ev.foot_lift_acceleration(x, params, setpoints, hs.phi_d, trig) <= 0.0),
         Result.FOOT_STUCK, code)
     code = jnp.where(is_lo & too_short, Result.STANCE_TOO_SHORT, code)
-    state_fall = ev.fall_code(x, params, thresholds)
+    state_fall = ev.fall_code(x, params, thresholds, trig)
     code = jnp.where(state_fall != 0, state_fall, code)
     code = jnp.where(event == ev.EV_TRUNK_LOW, Result.TRUNK_LOW, code)
     code = jnp.where(event == ev.EV_HIP, Result.HIP_BELOW_GROUND, code)
@@ -148,7 +150,7 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
 
     x_new = jnp.where(kind == KIND_TOUCHDOWN, ev.touchdown_reset(x), x)
     phi_new = jnp.where(kind == KIND_TOUCHDOWN,
-                        ctl.angle_of_attack(x[5], params, setpoints), hs.phi_d)
+                        ctl.angle_of_attack(x[IX["xd_c"]], params, setpoints), hs.phi_d)
     new_phase = (kind == KIND_TOUCHDOWN) | (kind == KIND_LIFTOFF)
     new = HybridState(
         x=jnp.where(active, x_new, hs.x),
@@ -156,7 +158,7 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
         phi_d=phi_new,
         stance=jnp.where(kind == KIND_TOUCHDOWN, True,
                          jnp.where(kind == KIND_LIFTOFF, False, hs.stance)),
-        apex_enabled=jnp.where(kind == KIND_LIFTOFF, x[6] > 0.0,
+        apex_enabled=jnp.where(kind == KIND_LIFTOFF, x[IX["yd_c"]] > 0.0,
                                jnp.where(kind == KIND_APEX, False, hs.apex_enabled)),
         t_phase_start=jnp.where(new_phase, t, hs.t_phase_start),
         check_min_duration=hs.check_min_duration | new_phase,

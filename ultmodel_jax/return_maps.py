@@ -30,9 +30,9 @@ from .hybrid import (
     liftoff_start,
     stance_start,
 )
-from .params import Params, Setpoints, Thresholds
+from .params import Params, Setpoints
 from .results import Result
-from .solver import SolverOptions
+from .solver import with_defaults
 
 SECTIONS = {
     "apex": ("y_c", "x_f - x_c", "y_f", "theta", "xd_c", "xd_f", "yd_f", "thetad", "phi_d"),
@@ -129,13 +129,6 @@ def _segments(hs: HybridState, if_apex, liftoff_after, params, setpoints, thresh
     return hs, kind, lo
 
 
-def _defaults(params, setpoints, thresholds, opts):
-    return (Params() if params is None else params,
-            Setpoints() if setpoints is None else setpoints,
-            Thresholds() if thresholds is None else thresholds,
-            SolverOptions() if opts is None else opts)
-
-
 def _finish(hs: HybridState, ok, z, lo: HybridState):
     result = jnp.where(hs.done, hs.code, jnp.where(ok, Result.COMPLETED, Result.NO_APEX))
     return MapResult(z=z, result=result.astype(jnp.int32), period=hs.t, x=hs.x,
@@ -144,7 +137,7 @@ def _finish(hs: HybridState, ok, z, lo: HybridState):
 
 def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
     """Apex to apex: flight down to touchdown, stance, flight up to the next apex."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     x, phi_d = apex_to_state(z)
     hs = flight_start(x, 0.0, phi_d)
     # touchdown, lift-off, apex (or touchdown)
@@ -155,7 +148,7 @@ def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapR
 
 def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
     """Touchdown to touchdown (post-impact states)."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     x, phi_d = touchdown_to_state(z, params, setpoints)
     hs = stance_start(x, 0.0, phi_d)
     # lift-off, apex or touchdown, touchdown if the one before was an apex
@@ -166,7 +159,7 @@ def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) ->
 
 def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
     """Lift-off to lift-off."""
-    params, setpoints, thresholds, opts = _defaults(params, setpoints, thresholds, opts)
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     x, phi_d = liftoff_to_state(z, params)
     hs = liftoff_start(x, 0.0, phi_d)
     bad = ~jnp.isfinite(x[0])  # hip higher than l0 above the foot: no such lift-off

@@ -14,7 +14,8 @@ before it is stable (docs/tuning.md). The screen looks elsewhere:
    cycles it converges to, with their multipliers and mean speeds, best first.
 
 Gradient tuning then starts from these cycles (`ultmodel tune --screen N`). Every claim
-about a screened or tuned cycle is checked by simulation (`tuning.perturbed_survival`).
+about a screened or tuned cycle is checked by simulation
+(`perturbation.perturbed_survival`).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from .params import (
     Setpoints,
     Thresholds,
     validate,
+    with_values,
 )
 from .results import Result
 from .return_maps import to_section
@@ -290,7 +292,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     them (stable first, then the smallest speed error), and tune `gains` by gradient
     (`tuning.tune_gains`) from the best `candidates` of them in turn until one
     converges and survives `check_steps` steps from its apex lowered by
-    `perturbation` (`tuning.perturbed_survival`).
+    `perturbation` (`perturbation.perturbed_survival`).
 
     Returns `(TuneResult or None, summary)`: the first tuned cycle that passed, else
     the best tried (converged first, then the smallest spectral radius); None when no
@@ -299,7 +301,8 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     holds the screen's counts, the candidates, every tuning tried and its check.
     `progress`: a tqdm bar for the screen and a line per tried candidate;
     `tune_progress(TuneStep)`: called after every tuning step."""
-    from .tuning import survival_check, tune_gains
+    from .perturbation import survival_check
+    from .tuning import tune_gains
 
     thresholds = Thresholds() if thresholds is None else thresholds
     names = [g for g in gains if g in (DEFAULT_BOX if box is None else box)]
@@ -323,7 +326,8 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                "candidates": [c.as_json() for c in cands[:candidates]], "tried": []}
     best = None
     for c in cands[:candidates]:
-        pc = dataclasses.replace(params, **{n: jnp.asarray(v) for n, v in c.gains.items()})
+        pc, _, _ = with_values(params, setpoints,
+                               **{n: jnp.asarray(v) for n, v in c.gains.items()})
         if progress:
             print(f"tuning from screened gain set {c.index}: max|lambda| "
                   f"{c.cycle.spectral_radius:.4f}, speed {c.speed:.3f}", flush=True)

@@ -253,7 +253,7 @@ def _dense_phases(t0s, t1s, x0s, phis, stances, params, setpoints, opts, n):
         ts = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, n)
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(ctl.vector_field), opts.solver, t0=t0, t1=t1, dt0=None,
-            y0=x0, args=(params, setpoints, phi, stance),
+            y0=x0, args=ctl.SegmentArgs(params, setpoints, phi, stance, jnp.asarray(False)),
             saveat=diffrax.SaveAt(ts=ts),
             stepsize_controller=diffrax.PIDController(rtol=opts.rtol, atol=opts.atol),
             max_steps=opts.max_solver_steps, throw=False)

@@ -13,6 +13,7 @@ import optimistix as optx
 
 from . import controller as ctl
 from . import events as ev
+from .params import Params, Setpoints, Thresholds
 from .results import Result
 
 
@@ -68,6 +69,15 @@ class Segment(eqx.Module):
     event: jnp.ndarray  # int, index into `events.EVENT_FNS`, or EV_NONE
     failure: jnp.ndarray  # int Result code of a solver failure, 0 if none
     num_steps: jnp.ndarray  # solver steps taken
+
+
+def with_defaults(params=None, setpoints=None, thresholds=None, opts=None):
+    """`(params, setpoints, thresholds, opts)` with each `None` replaced by its default
+    (Table I, the paper's set-point, the default thresholds and solver options)."""
+    return (Params() if params is None else params,
+            Setpoints() if setpoints is None else setpoints,
+            Thresholds() if thresholds is None else thresholds,
+            SolverOptions() if opts is None else opts)
 
 
 def solve_segment(x0, t0, t1, phi_d, stance, apex_enabled, params, setpoints,

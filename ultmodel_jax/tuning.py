@@ -68,10 +68,20 @@ import optax
 import optimistix as optx
 
 from .cycles import STRUCTURAL_ZEROS, CycleResult, LimitCycle, _to_cycle, fixed_point_record
+from .dynamics import IX
 from .events import foot_lift_acceleration
-from .params import PARAM_NAMES, SETPOINT_NAMES, Params, Setpoints, Thresholds, validate
+from .params import (
+    PARAM_NAMES,
+    SETPOINT_NAMES,
+    Params,
+    Setpoints,
+    Thresholds,
+    validate,
+    with_values,
+)
+from .perturbation import perturb_apex, perturbed_start, perturbed_survival, survival_check
 from .results import Result
-from .return_maps import SECTIONS, apex_to_state, from_section, return_map
+from .return_maps import SECTIONS, from_section, return_map
 from .solver import SolverOptions
 
 #: the controller gains of the paper (docs/model.md), the VPP offset angle `delta`
@@ -176,9 +186,9 @@ def _values(u, names, ref, params):
 
 
 def _apply(values, params, setpoints):
-    p = {k: v for k, v in values.items() if k in PARAM_NAMES}
-    s = {k: v for k, v in values.items() if k in SETPOINT_NAMES}
-    return dataclasses.replace(params, **p), dataclasses.replace(setpoints, **s)
+    """`(params, setpoints)` with the tuned values (names checked by
+    `check_gain_names`) replaced."""
+    return with_values(params, setpoints, **values)[:2]
 
 
 # ----------------------------------------------------------------- objective
@@ -200,7 +210,7 @@ def gelfand_radius(J, squarings: int = 5):
 def mean_speed(section, z, r, params, setpoints):
     """Forward CoM travel over one return of the map divided by its period."""
     x0 = from_section(section, z, params, setpoints)[0]
-    return (r.x[0] - x0[0]) / r.period
+    return (r.x[IX["x_c"]] - x0[IX["x_c"]]) / r.period
 
 
 def cycle_speed(z, params, setpoints, thresholds=None, opts=None, section="apex"):
@@ -213,9 +223,22 @@ def cycle_speed(z, params, setpoints, thresholds=None, opts=None, section="apex"
     return float(mean_speed(section, z, r, params, setpoints))
 
 
-def perturb_apex(z, fraction):
-    """The apex point with the trunk height `y_c` lowered by `fraction`."""
-    return z.at[0].multiply(1.0 - fraction)
+class TuneAux(eqx.Module):
+    """The tuning objective's value and parts at one evaluation (`evaluate`)."""
+
+    total: jnp.ndarray  # the weighted objective
+    z: jnp.ndarray  # the cycle (section coordinates)
+    residual: jnp.ndarray  # max |P(z) - z|
+    iterations: jnp.ndarray  # Newton steps
+    map_result: jnp.ndarray  # Result code of the map at z
+    jacobian: jnp.ndarray  # DP(z)
+    period: jnp.ndarray  # s
+    speed: jnp.ndarray  # mean forward speed, m/s
+    speed_error: jnp.ndarray  # (speed - xd_c_des) / xd_c_des
+    gelfand: jnp.ndarray  # the stability bound ||DP^k||_F^(1/k)
+    contraction: jnp.ndarray  # robustness term (NaN when not weighted)
+    liftoff_acceleration: jnp.ndarray  # margin term's foot acceleration (NaN: off)
+    fold: jnp.ndarray  # -log |det(I - DP)|
 
 
 class _Problem(eqx.Module):
@@ -303,10 +326,11 @@ class _Problem(eqx.Module):
                 ok, jnp.log(jnp.linalg.norm(zk - z) / d0) / ob.robustness_hops, jnp.inf)
             total = total + w["robustness"] * contraction
         residual = jnp.max(jnp.abs(jax.lax.stop_gradient(r.z - z)))
-        aux = dict(total=total, z=z, residual=residual, iterations=iters,
-                   map_result=r.result, jacobian=J, period=r.period, speed=v,
-                   speed_error=speed_err, gelfand=rho_s, contraction=contraction,
-                   liftoff_acceleration=lift, fold=fold)
+        aux = TuneAux(total=total, z=z, residual=residual, iterations=iters,
+                      map_result=r.result, jacobian=J, period=r.period, speed=v,
+                      speed_error=speed_err, gelfand=rho_s,
+                      contraction=jnp.asarray(contraction, jnp.float64),
+                      liftoff_acceleration=jnp.asarray(lift, jnp.float64), fold=fold)
         return (total, z), jax.tree_util.tree_map(jax.lax.stop_gradient, aux)
 
     def value_and_grad(self, u, z0):
@@ -403,8 +427,8 @@ class TuneResult:
 
 
 def _cycle_from_aux(aux, section, tol) -> LimitCycle:
-    fp = fixed_point_record(aux["z"], aux["residual"], aux["iterations"],
-                            aux["jacobian"], aux["map_result"], aux["period"], tol)
+    fp = fixed_point_record(aux.z, aux.residual, aux.iterations,
+                            aux.jacobian, aux.map_result, aux.period, tol)
     return _to_cycle(fp, section, tol)
 
 
@@ -491,14 +515,14 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     if cycle0.result != CycleResult.CONVERGED:
         raise ValueError(f"no cycle to tune from z0: Newton gave {cycle0.result.label} "
                          f"(residual {cycle0.residual:.3g})")
-    if not np.isfinite(float(aux["total"])):
+    if not np.isfinite(float(aux.total)):
         raise ValueError(
             "the objective is not finite at the start cycle (residual "
             f"{cycle0.residual:.3g}): the perturbed start of the robustness term falls "
             "within its hops, or the lift-off margin is violated (foot_stuck); lower "
             "the perturbation or drop that term")
     values0 = _float_values(names, ref, params, u)
-    speed0 = float(aux["speed"])
+    speed0 = float(aux.speed)
 
     opt = optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
     state = opt.init(jnp.asarray(u))
@@ -511,7 +535,7 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     def done(a, c):
         ok = c.result == CycleResult.CONVERGED and c.spectral_radius <= target_radius
         if objective.speed > 0:
-            ok = ok and abs(float(a["speed_error"])) <= speed_tol
+            ok = ok and abs(float(a.speed_error)) <= speed_tol
         return ok
 
     if iterations is None and done(aux, cycle0):
@@ -522,14 +546,14 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
         updates, new_state = opt.update(best["grad"], state, jnp.asarray(best["u"]))
         u_new = np.asarray(optax.apply_updates(jnp.asarray(best["u"]), updates))
         # predictor: the IFT tangent of the accepted cycle; Newton corrects from there
-        z_pred = np.asarray(best["aux"]["z"]) + np.asarray(best["dz"]) @ (u_new - best["u"])
+        z_pred = np.asarray(best["aux"].z) + np.asarray(best["dz"]) @ (u_new - best["u"])
         a_new, g_new, dz_new = _value_and_grad(problem, jnp.asarray(u_new),
                                                jnp.asarray(z_pred))
         c_new = _cycle_from_aux(a_new, section, tol)
-        jump = float(np.max(np.abs(np.asarray(a_new["z"]) - z_pred)))
+        jump = float(np.max(np.abs(np.asarray(a_new.z) - z_pred)))
         if c_new.result != CycleResult.CONVERGED:
             why = f"rejected: Newton {c_new.result.label}"
-        elif not np.isfinite(float(a_new["total"])) or not np.all(np.isfinite(g_new)):
+        elif not np.isfinite(float(a_new.total)) or not np.all(np.isfinite(g_new)):
             why = "rejected: objective not finite (a fall in the robustness hops?)"
         elif jump > max_jump:
             why = f"rejected: cycle {jump:.3g} away from the prediction"
@@ -537,11 +561,11 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
             why = "accepted"
         accepted = why == "accepted"
         step = TuneStep(iteration=it, accepted=accepted, reason=why,
-                        objective=float(a_new["total"]),
+                        objective=float(a_new.total),
                         spectral_radius=(c_new.spectral_radius
                                          if c_new.result == CycleResult.CONVERGED
                                          else math.nan),
-                        speed=float(a_new["speed"]),
+                        speed=float(a_new.speed),
                         values=_float_values(names, ref, params, u_new),
                         learning_rate=lr)
         history.append(step)
@@ -567,10 +591,10 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     p1, s1 = _apply({k: jnp.asarray(v) for k, v in values1.items()}, params, setpoints)
     return TuneResult(section=section, names=names, values_before=values0,
                       values_after=values1, cycle_before=cycle0, cycle_after=cycle1,
-                      speed_before=speed0, speed_after=float(best["aux"]["speed"]),
+                      speed_before=speed0, speed_after=float(best["aux"].speed),
                       params=p1, setpoints=s1, history=history, converged=converged,
                       reason=reason, seconds=time.perf_counter() - t_start,
-                      objective_before=float(aux["total"]))
+                      objective_before=float(aux.total))
 
 
 def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objective=None,
@@ -596,35 +620,7 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
                                         jnp.float64))
 
 
-def perturbed_start(z_apex, fraction: float = 0.075):
-    """`(x0, phi_d0)`: the cycle's apex with the trunk height lowered by `fraction`
-    (the paper's perturbation test, docs/model.md), everything else unchanged."""
-    x, phi_d = apex_to_state(perturb_apex(jnp.asarray(z_apex, jnp.float64), fraction))
-    return x, phi_d
-
-
-def perturbed_survival(z_apex, params: Params, setpoints: Setpoints,
-                       thresholds: Thresholds | None = None, *,
-                       fraction: float = 0.075, n_steps: int = 100,
-                       opts: SolverOptions | None = None):
-    """Simulate `n_steps` from the perturbed apex; returns the `Simulation`."""
-    from .simulation import simulate
-
-    x0, phi_d0 = perturbed_start(z_apex, fraction)
-    return simulate(x0, params, setpoints, n_steps=n_steps, phi_d0=phi_d0,
-                    thresholds=thresholds, opts=opts)
-
-
-def survival_check(z_apex, params: Params, setpoints: Setpoints,
-                   thresholds: Thresholds | None = None, *, fraction: float = 0.075,
-                   n_steps: int = 100, opts: SolverOptions | None = None) -> dict:
-    """`perturbed_survival` as JSON: `{"steps": steps completed, "result": label}`."""
-    sim = perturbed_survival(z_apex, params, setpoints, thresholds, fraction=fraction,
-                             n_steps=n_steps, opts=opts)
-    return {"steps": int(sim.steps_completed), "result": Result(int(sim.result)).label}
-
-
-__all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneResult",
-           "TuneStep", "check_gain_names", "cycle_speed", "evaluate", "gelfand_radius",
-           "make_problem", "mean_speed", "perturb_apex", "perturbed_start",
-           "perturbed_survival", "survival_check", "tune_gains"]
+__all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneAux",
+           "TuneResult", "TuneStep", "check_gain_names", "cycle_speed", "evaluate",
+           "gelfand_radius", "make_problem", "mean_speed", "perturb_apex",
+           "perturbed_start", "perturbed_survival", "survival_check", "tune_gains"]
