@@ -28,7 +28,7 @@ REF_RTOL, REF_ATOL = 1e-12, 1e-13
 
 
 def main(argv=None):
-    from ultmodel_jax.cli import CLIError, sweep_solver_options, use_all_cpu_cores
+    from ultmodel_jax.runner import solver_options, use_all_cpu_cores
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("configs", nargs="+", help="SOLVER,RTOL,ATOL, e.g. Dopri8,1e-9,1e-10")
@@ -42,9 +42,9 @@ def main(argv=None):
         if len(parts) != 3:
             ap.error(f"a configuration is SOLVER,RTOL,ATOL, got {c!r}")
         try:
-            configs.append((parts[0], sweep_solver_options(parts[0], float(parts[1]),
-                                                           float(parts[2]))))
-        except (CLIError, ValueError) as e:
+            configs.append((parts[0], solver_options(parts[0], float(parts[1]),
+                                                     float(parts[2]))))
+        except ValueError as e:
             ap.error(f"configuration {c!r}: {e}")
 
     use_all_cpu_cores()

@@ -37,14 +37,13 @@ PRESETS = {  # (cells per axis, steps)
     "full": (64, 100),
     "gpu": (256, 100),
 }
-GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
 
 
 SCIPY_RTOL, SCIPY_ATOL = 1e-9, 1e-10  # the reference's tolerances (the paper's)
 
 
 def main(argv=None):
-    from ultmodel_jax.cli import SWEEP_SOLVERS, sweep_solver_options, use_all_cpu_cores
+    from ultmodel_jax.runner import SWEEP_SOLVERS, solver_options, use_all_cpu_cores
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", choices=PRESETS, default="small")
@@ -70,6 +69,7 @@ def main(argv=None):
     from ultmodel_jax.cycles import newton_fixed_point
     from ultmodel_jax.results import Result
     from ultmodel_jax.return_maps import apex_to_state
+    from ultmodel_jax.starts import STABLE_GUESS  # the stable cycle of docs/cycles.md
     from ultmodel_jax.sweep import steps_to_fall
 
     n_axis, n_steps = PRESETS[args.preset]
@@ -78,7 +78,7 @@ def main(argv=None):
     p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
 
     t = time.perf_counter()
-    fp = newton_fixed_point(np.array(GUESS), p, s)
+    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
     newton_s = time.perf_counter() - t
     if not bool(fp.converged):
         raise SystemExit(f"Newton did not converge (residual {float(fp.residual):.2e})")
@@ -86,7 +86,7 @@ def main(argv=None):
     x_star = np.asarray(x_star)
     h = args.half_width
     axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_xd_c": f"{-10 * h}:{10 * h}:{n_axis}"}
-    opts = sweep_solver_options(args.solver, args.rtol, args.atol)
+    opts = solver_options(args.solver, args.rtol, args.atol)
     ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
                            n_steps=n_steps, lanes=lanes, progress=not args.json,
                            opts=opts)

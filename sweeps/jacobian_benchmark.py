@@ -12,8 +12,6 @@ import argparse
 import json
 import time
 
-Z = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
-
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -26,9 +24,10 @@ def main(argv=None):
 
     import ultmodel_jax as u
     from ultmodel_jax.return_maps import apex_map
+    from ultmodel_jax.starts import STABLE_GUESS  # the stable cycle of docs/cycles.md
 
     p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    z = jnp.asarray(Z)
+    z = jnp.asarray(STABLE_GUESS)
     f = jax.jit(lambda zz: apex_map(zz, p, s).z)
     jac = jax.jit(jax.jacfwd(lambda zz: apex_map(zz, p, s).z))
     h = 1e-6

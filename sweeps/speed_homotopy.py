@@ -51,9 +51,9 @@ def main():
 
     import ultmodel_jax as u
     from ultmodel_jax import tuning
-    from ultmodel_jax.cli import use_all_cpu_cores
     from ultmodel_jax.cycles import newton_fixed_point
     from ultmodel_jax.figures import STABLE_GUESS, STABLE_PARAMS, STABLE_SETPOINT
+    from ultmodel_jax.runner import use_all_cpu_cores
 
     use_all_cpu_cores()
     from ultmodel_jax import compile_cache

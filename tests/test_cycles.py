@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import ultmodel_jax as u
+from ultmodel_jax import starts
 from ultmodel_jax.cycles import CycleResult, cycle_sensitivity, find_limit_cycle
 from ultmodel_jax.return_maps import apex_to_state
 
@@ -77,7 +78,7 @@ def test_ift_sensitivities_match_finite_differences(cycle):
 
 
 STABLE_P = u.Params(c=3800.0, d_vpp=0.1)
-STABLE_GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
+STABLE_GUESS = list(starts.STABLE_GUESS)
 
 
 @pytest.mark.slow

@@ -24,10 +24,11 @@ from helpers import strict_json
 import ultmodel_jax as u
 from ultmodel_jax import tuning as tn
 from ultmodel_jax.cycles import find_limit_cycle
+from ultmodel_jax.starts import STABLE_GUESS
 
 P = u.Params(c=3800.0, d_vpp=0.1)
 S = u.Setpoints(2.5, 0.05)
-GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
+GUESS = list(STABLE_GUESS)
 GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta")
 # every term on (the compiled program depends only on which terms are on, not on the
 # weights, so every test here and the CLI test share one compilation)

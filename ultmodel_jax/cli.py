@@ -17,6 +17,7 @@ import numpy as np
 from . import __version__
 from .params import ALL_NAMES, Params, Setpoints, Thresholds, as_dict, validate, with_values
 from .results import Result
+from .runner import SWEEP_SOLVERS, use_all_cpu_cores  # noqa: F401  (re-exported)
 from .starts import START_NAMES, start_state
 
 
@@ -247,18 +248,14 @@ def cmd_animate(args):
     return 0
 
 
-SWEEP_SOLVERS = ("Tsit5", "Dopri5", "Dopri8")  # the sweep engine's solvers on offer
-
-
 def sweep_solver_options(name: str, rtol: float, atol: float):
-    """`SolverOptions` for the diffrax solver `name` (one of `SWEEP_SOLVERS`)."""
-    import diffrax
+    """`runner.solver_options`, its error in the command line's words."""
+    from .runner import solver_options
 
-    from .solver import SolverOptions
-
-    if name not in SWEEP_SOLVERS:
-        raise CLIError(f"--solver must be one of {', '.join(SWEEP_SOLVERS)}, got {name!r}")
-    return SolverOptions(solver=getattr(diffrax, name)(), rtol=rtol, atol=atol)
+    try:
+        return solver_options(name, rtol, atol)
+    except ValueError as e:
+        raise CLIError(f"--{e}") from None
 
 
 def cmd_sweep(args):
@@ -690,28 +687,6 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--dpi", type=int, default=120)
     ps.set_defaults(func=cmd_plot_sweep)
     return ap
-
-
-def use_all_cpu_cores():
-    """Split the host CPU into one JAX device per core (sweeps run one lane pool per
-    device) unless the user set XLA_FLAGS' device count, and let XLA:CPU's vectoriser
-    use 512-bit vectors unless the user chose a width (`prefer_vector_width` is a
-    preference: on a CPU without AVX-512 LLVM keeps to the widths it has). Measured on
-    this machine's AVX-512 CPU, Dopri8 benchmark sweep: 37.5 against 45.0 us per
-    lane-hop, with bitwise equal results. Only effective before JAX starts its
-    backends."""
-    from jax._src import xla_bridge
-
-    if xla_bridge.backends_are_initialized():  # too late (e.g. main() called in-process)
-        return
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
-        flags += f" --xla_force_host_platform_device_count={n}"
-    if "xla_cpu_prefer_vector_width" not in flags:
-        flags += " --xla_cpu_prefer_vector_width=512"
-    os.environ["XLA_FLAGS"] = flags.strip()
 
 
 def main(argv=None) -> int:

@@ -7,9 +7,10 @@ implicit function theorem.
   solve by lineax) from one guess;
 - `find_limit_cycle(params, setpoints, z0=... | x0=... | n_starts=...)`: from a guess,
   from the state after simulating some steps, or by a vmapped multi-start search;
-- `cycle_sensitivity(fp, name, ...)`: `dz*/dp = (I - DP)^{-1} dP/dp` and the
-  multipliers' derivatives `dlambda = u^H (dDP) v / (u^H v)`, with
-  `dDP = D^2P[dz*] + d(DP)/dp` by forward-over-forward autodiff (not by unrolling hops).
+- `find_cycles(params, setpoints, n_starts=...)`: every distinct cycle of a vmapped
+  multi-start Newton (one sampler, `_wide_guesses`, serves both searches);
+- `cycle_sensitivity`, `continue_cycle`, `continue_grid`: in `continuation` (the
+  implicit function theorem), re-exported here.
 """
 
 from __future__ import annotations
@@ -25,12 +26,9 @@ import numpy as np
 import optimistix as optx
 
 from .params import (
-    PARAM_NAMES,
-    SETPOINT_NAMES,
     Params,
     Setpoints,
     Thresholds,
-    with_values,
 )
 from .results import Result
 from .return_maps import SECTIONS, return_map, to_section
@@ -238,220 +236,6 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
     return _to_cycle(fp, section, tol)
 
 
-def _replace(params, setpoints, name, value):
-    """`(params, setpoints)` with `name` (a parameter or set-point) set to `value`."""
-    if name not in PARAM_NAMES + SETPOINT_NAMES:
-        raise ValueError(f"unknown parameter {name!r}; allowed: "
-                         f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
-    return with_values(params, setpoints, **{name: value})[:2]
-
-
-def _param_map(name, params, setpoints, thresholds, section, opts):
-    """`(z, v) -> P(z)` with parameter `name` set to `v`."""
-    P = return_map(section)
-
-    def Pz(zz, v):
-        p, s = _replace(params, setpoints, name, v)
-        return P(zz, p, s, thresholds, opts).z
-
-    return Pz
-
-
-def _ift_tangent(Pz, z, value):
-    """`(DP, dz*/dp)` with `dz*/dp = (I - DP)^{-1} dP/dp` (implicit function theorem)."""
-    J = jax.jacfwd(Pz, argnums=0)(z, value)
-    dPdp = jax.jacfwd(Pz, argnums=1)(z, value)
-    return J, jnp.linalg.solve(jnp.eye(z.shape[0]) - J, dPdp)
-
-
-@eqx.filter_jit
-def _sensitivity(z, value, name, params, setpoints, thresholds, section, opts):
-    Pz = _param_map(name, params, setpoints, thresholds, section, opts)
-    J, dz = _ift_tangent(Pz, z, value)
-    # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
-    dJ = jax.jvp(lambda zz, v: jax.jacfwd(Pz, argnums=0)(zz, v), (z, value),
-                 (dz, jnp.ones_like(value)))[1]
-    return J, dz, dJ
-
-
-def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None,
-                      setpoints: Setpoints | None = None,
-                      thresholds: Thresholds | None = None,
-                      opts: SolverOptions | None = None) -> dict:
-    """Derivatives of a converged cycle with respect to one parameter or set-point, by
-    the implicit function theorem at the fixed point.
-
-    Returns `{"dz": dz*/dp, "dmultipliers": dlambda/dp (complex, in the order of
-    cycle.multipliers), "dspectral_radius": d max|lambda| / dp}`. Eigenvalue
-    derivatives use `dlambda = u^H dDP v / (u^H v)` (left/right eigenvectors), valid for
-    simple eigenvalues."""
-    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
-    if cycle.result != CycleResult.CONVERGED:
-        raise ValueError("cycle_sensitivity needs a converged cycle")
-    p0 = {**{n: params for n in PARAM_NAMES}, **{n: setpoints for n in SETPOINT_NAMES}}
-    if name not in p0:
-        raise ValueError(f"unknown parameter {name!r}; allowed: {', '.join(p0)}")
-    value = jnp.asarray(getattr(p0[name], name), jnp.float64)
-    J, dz, dJ = _sensitivity(jnp.asarray(cycle.z), value, name, params, setpoints,
-                             thresholds, cycle.section, opts)
-    J, dJ = np.asarray(J), np.asarray(dJ)
-    lam, V = np.linalg.eig(J)
-    lamL, U = np.linalg.eig(J.T)
-    dlam = np.zeros(len(lam), complex)
-    for i, li in enumerate(lam):
-        j = int(np.argmin(np.abs(lamL - li)))
-        u, v = U[:, j], V[:, i]
-        dlam[i] = (u @ dJ @ v) / (u @ v)
-    order = np.argsort(-np.abs(lam))
-    lam, dlam = lam[order], dlam[order]
-    # d|lambda_0|/dp for the largest multiplier (the spectral radius)
-    drho = float(np.real(np.conj(lam[0]) * dlam[0]) / max(abs(lam[0]), 1e-300))
-    return {"dz": np.asarray(dz), "multipliers": lam, "dmultipliers": dlam,
-            "dspectral_radius": drho}
-
-
-@eqx.filter_jit
-def _tangent(z, value, name, params, setpoints, thresholds, section, opts):
-    """IFT tangent of the fixed point, dz*/dp."""
-    Pz = _param_map(name, params, setpoints, thresholds, section, opts)
-    return _ift_tangent(Pz, z, value)[1]
-
-
-def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None = None,
-                   setpoints: Setpoints | None = None,
-                   thresholds: Thresholds | None = None,
-                   opts: SolverOptions | None = None, tol: float = 1e-11,
-                   max_halvings: int = 4) -> list:
-    """Follow a converged cycle along `values` of one parameter or set-point (`values`
-    in order, starting next to the value in `params`/`setpoints`). Predictor: the
-    previous fixed point plus its IFT tangent `dz*/dp` times the step; corrector:
-    Newton. A step whose Newton fails is halved (up to `max_halvings` times); the
-    continuation stops at the first value it cannot reach. Returns one `LimitCycle`
-    per value reached (the last one not converged if it stopped)."""
-    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
-    if name not in PARAM_NAMES + SETPOINT_NAMES:
-        raise ValueError(f"unknown parameter {name!r}; allowed: "
-                         f"{', '.join(PARAM_NAMES + SETPOINT_NAMES)}")
-    owner = params if name in PARAM_NAMES else setpoints
-    v_prev = float(getattr(owner, name))
-    z = jnp.asarray(cycle.z)
-    out = []
-
-    def solve(z, v_from, v_to):
-        p0, s0 = _replace(params, setpoints, name, jnp.asarray(v_from, jnp.float64))
-        dz = _tangent(z, jnp.asarray(v_from, jnp.float64), name, p0, s0, thresholds,
-                      cycle.section, opts)
-        p, s = _replace(params, setpoints, name, jnp.asarray(v_to, jnp.float64))
-        fp = newton_fixed_point(z + dz * (v_to - v_from), p, s, thresholds,
-                                section=cycle.section, opts=opts, tol=tol)
-        return _to_cycle(fp, cycle.section, tol)
-
-    for v in np.asarray(values, float):
-        target = float(v)
-        for attempt in range(max_halvings + 1):
-            # walk from v_prev to target in 2**attempt equal sub-steps
-            n_sub = 2**attempt
-            zz, vv, ok = z, v_prev, True
-            for k in range(1, n_sub + 1):
-                vk = v_prev + (target - v_prev) * k / n_sub
-                c = solve(zz, vv, vk)
-                if c.result != CycleResult.CONVERGED:
-                    ok = False
-                    break
-                zz, vv = jnp.asarray(c.z), vk
-            if ok:
-                break
-        out.append(c)
-        if c.result != CycleResult.CONVERGED:
-            break
-        z, v_prev = jnp.asarray(c.z), target
-    return out
-
-
-def continue_grid(cycle: LimitCycle, xd_values, l0_values, params: Params | None = None,
-                  setpoints: Setpoints | None = None,
-                  thresholds: Thresholds | None = None,
-                  opts: SolverOptions | None = None, tol: float = 1e-11):
-    """Follow a converged cycle over the `(xd_c_des, l0_des)` grid.
-
-    The cycle (computed at `setpoints`) is first continued to the nearest grid point,
-    then along `l0_des` through that point's column (both ways), then from each column
-    point along `xd_c_des` (both ways), each leg by `continue_cycle` (IFT predictor,
-    Newton corrector, step halving); a leg stops where the family is lost (a fold, a
-    fall in the cycle or a jump). Returns an `xarray.Dataset` over `(xd_c_des, l0_des)`
-    with `spectral_radius` (NaN where no cycle was reached), `stable`, `converged`,
-    `period` and the fixed point `z` (section coordinates)."""
-    import xarray as xr
-
-    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
-    if cycle.result != CycleResult.CONVERGED:
-        raise ValueError("continue_grid needs a converged cycle")
-    xs = np.asarray(xd_values, float)
-    ls = np.asarray(l0_values, float)
-    for name, a in (("xd_values", xs), ("l0_values", ls)):
-        if a.ndim != 1 or a.size == 0 or not np.all(np.diff(a) > 0):
-            raise ValueError(f"{name} must be a non-empty increasing 1-D sequence")
-    n = len(cycle.z)
-    Z = np.full((len(xs), len(ls), n), np.nan)
-    R = np.full((len(xs), len(ls)), np.nan)
-    T = np.full((len(xs), len(ls)), np.nan)
-
-    def put(i, j, c):
-        if c.result == CycleResult.CONVERGED:
-            Z[i, j], R[i, j], T[i, j] = c.z, c.spectral_radius, c.period
-            return True
-        return False
-
-    def sp(xd, l0):
-        return dataclasses.replace(setpoints, xd_c_des=jnp.asarray(xd, jnp.float64),
-                                   l0_des=jnp.asarray(l0, jnp.float64))
-
-    def leg(c, name, values, s):
-        """Continue `c` (at set-points `s`) along `name` over `values`."""
-        if len(values) == 0:
-            return []
-        return continue_cycle(c, name, values, params, s, thresholds, opts, tol=tol)
-
-    i0 = int(np.argmin(np.abs(xs - float(setpoints.xd_c_des))))
-    j0 = int(np.argmin(np.abs(ls - float(setpoints.l0_des))))
-    c = cycle
-    s = setpoints
-    for name, target in (("xd_c_des", xs[i0]), ("l0_des", ls[j0])):
-        if float(getattr(s, name)) != target:
-            got = leg(c, name, [target], s)
-            if not got or got[-1].result != CycleResult.CONVERGED:
-                raise ValueError(f"the cycle could not be continued to the grid point "
-                                 f"{name} = {target:g}")
-            c = got[-1]
-        s = sp(target if name == "xd_c_des" else s.xd_c_des,
-               target if name == "l0_des" else s.l0_des)
-    put(i0, j0, c)
-    column = {j0: c}
-    for js in (range(j0 + 1, len(ls)), range(j0 - 1, -1, -1)):
-        js = list(js)
-        for j, cj in zip(js, leg(c, "l0_des", ls[js], sp(xs[i0], ls[j0])), strict=False):
-            if put(i0, j, cj):
-                column[j] = cj
-    for j, cj in column.items():
-        for is_ in (range(i0 + 1, len(xs)), range(i0 - 1, -1, -1)):
-            is_ = list(is_)
-            for i, ci in zip(is_, leg(cj, "xd_c_des", xs[is_], sp(xs[i0], ls[j])),
-                             strict=False):
-                put(i, j, ci)
-    ok = np.isfinite(R)
-    return xr.Dataset(
-        {"spectral_radius": (("xd_c_des", "l0_des"), R),
-         "converged": (("xd_c_des", "l0_des"), ok),
-         "stable": (("xd_c_des", "l0_des"), ok & (np.nan_to_num(R, nan=np.inf) < 1)),
-         "period": (("xd_c_des", "l0_des"), T),
-         "z": (("xd_c_des", "l0_des", "coordinate"), Z)},
-        coords={"xd_c_des": ("xd_c_des", xs, {"units": "m/s"}),
-                "l0_des": ("l0_des", ls, {"units": "m"}),
-                "coordinate": list(SECTIONS[cycle.section])},
-        attrs={"section": cycle.section, "start_xd_c_des": float(setpoints.xd_c_des),
-               "start_l0_des": float(setpoints.l0_des)})
-
-
 def _wide_guesses(n, params, setpoints, rng):
     """Apex-like guesses over a wide range of speeds (1 m/s to 1.1 xd_c_des), leg
     lengths near the swing rest length `l0 - l0_des`, foot heights and rates."""
@@ -504,3 +288,15 @@ def _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_ste
                else Result(int(code)).label)
         failures[why] = failures.get(why, 0) + 1
     return sorted(out, key=lambda c: c.spectral_radius), failures
+
+
+# sensitivities and continuation live in their own module; re-exported here
+from .continuation import (  # noqa: E402
+    continue_cycle as continue_cycle,
+)
+from .continuation import (  # noqa: E402
+    continue_grid as continue_grid,
+)
+from .continuation import (  # noqa: E402
+    cycle_sensitivity as cycle_sensitivity,
+)

@@ -36,6 +36,8 @@ transition, where `diffeqsolve` re-selects it.
 
 from __future__ import annotations
 
+import dataclasses
+
 import diffrax
 import equinox as eqx
 import jax
@@ -154,6 +156,32 @@ def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
     )
 
 
+class StepRecord(eqx.Module):
+    """One solver step of every lane before its transition (`_soa_step`): the
+    candidate, the controller's verdict and the event detection. Fields in
+    alphabetical order (the order of a dict's leaves, so that `_Packed` lays the record
+    out as it did the dict this replaced); `k` and `valid` are filled in on the event
+    path only."""
+
+    dt_next: jnp.ndarray  # the controller's next step
+    ev_new: jnp.ndarray  # event function values at the candidate
+    f1: jnp.ndarray  # vector field at the candidate (first-same-as-last)
+    failure: jnp.ndarray  # int32 Result of a solver failure, 0 if none
+    idx: jnp.ndarray  # which event crossed (the first in priority order)
+    keep: jnp.ndarray  # the controller accepts the step
+    need: jnp.ndarray  # the lane needs the event path (an event, a limit, a failure)
+    pid_state: object  # the controller's state after the step
+    running: jnp.ndarray  # the lane runs a cell
+    seg_steps: jnp.ndarray  # steps in the current segment
+    t0: jnp.ndarray  # the step's start
+    t1: jnp.ndarray  # the step's end
+    t_guess: jnp.ndarray  # the event time guess (linear in the event values)
+    trig: jnp.ndarray  # an event crossed in this step
+    y1: jnp.ndarray  # the candidate state
+    k: jnp.ndarray | None = None  # stage increments (event path)
+    valid: jnp.ndarray | None = None  # a real lane (event path)
+
+
 def _soa_step(lanes: Lane, opts: SolverOptions):
     """One solver step of every lane, with event detection (no transition yet),
     computed in struct-of-arrays layout.
@@ -207,10 +235,10 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     failure = jnp.where(seg_steps > opts.max_solver_steps, Result.SOLVER_MAX_STEPS,
                         failure)
     need = running & (any_trig | at_limit | (failure != 0))
-    st = dict(y1=y1, f1=f1, keep=keep, dt_next=dt_next, pid_state=pid_state,
-              ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
-              seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
-              running=running, need=need, t0=t0, t1=t1)
+    st = StepRecord(y1=y1, f1=f1, keep=keep, dt_next=dt_next, pid_state=pid_state,
+                    ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
+                    seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
+                    running=running, need=need, t0=t0, t1=t1)
     return st, fs
 
 
@@ -240,24 +268,24 @@ def _prescaled_pid():
 def _plain_update(L: Lane, st) -> Lane:
     """Accept or reject a step that crossed no event (all lanes, elementwise; `L` and
     `st` in struct-of-arrays layout, a lane's mask broadcasts over its rows)."""
-    running = st["running"]
-    accept = running & st["keep"] & ~st["need"]
+    running = st.running
+    accept = running & st.keep & ~st.need
     hs = eqx.tree_at(lambda h: (h.x, h.t), L.hs,
-                     (jnp.where(accept, st["y1"], L.hs.x),
-                      jnp.where(accept, st["t1"], L.hs.t)))
-    dt = jnp.where(jnp.isfinite(st["dt_next"]) & (st["dt_next"] > 0), st["dt_next"],
+                     (jnp.where(accept, st.y1, L.hs.x),
+                      jnp.where(accept, st.t1, L.hs.t)))
+    dt = jnp.where(jnp.isfinite(st.dt_next) & (st.dt_next > 0), st.dt_next,
                    0.25 * L.dt)  # a NaN step shrinks the next one
-    move = running & ~st["need"]
+    move = running & ~st.need
     return eqx.tree_at(
         lambda l: (l.hs, l.dt, l.f0, l.pid_state, l.ev_prev, l.seg_steps),
         L,
         (hs,
          jnp.where(move, dt, L.dt),
-         jnp.where(accept, st["f1"], L.f0),
-         jax.tree_util.tree_map(lambda a, b: jnp.where(move, a, b), st["pid_state"],
+         jnp.where(accept, st.f1, L.f0),
+         jax.tree_util.tree_map(lambda a, b: jnp.where(move, a, b), st.pid_state,
                                 L.pid_state),
-         jnp.where(accept, st["ev_new"], L.ev_prev),
-         jnp.where(move, st["seg_steps"], L.seg_steps).astype(jnp.int32)),
+         jnp.where(accept, st.ev_new, L.ev_prev),
+         jnp.where(move, st.seg_steps, L.seg_steps).astype(jnp.int32)),
     )
 
 
@@ -268,24 +296,24 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
     hs = L.hs
     args = _args(hs, L.params, L.setpoints, L.thresholds)
     tab = rk.tableau(opts.solver)
-    interp = tab.interpolation(t0=st["t0"], t1=st["t1"], y0=hs.x, y1=st["y1"], k=st["k"])
-    trig = st["trig"]
+    interp = tab.interpolation(t0=st.t0, t1=st.t1, y0=hs.x, y1=st.y1, k=st.k)
+    trig = st.trig
 
     def g(t, _):
         # lanes without a crossing solve a trivial problem (converged at once)
-        val = _event_values(t, interp.evaluate(t), args)[st["idx"]]
-        return jnp.where(trig, val, t - st["t_guess"])
+        val = _event_values(t, interp.evaluate(t), args)[st.idx]
+        return jnp.where(trig, val, t - st.t_guess)
 
     sol = optx.root_find(g, optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
-                         st["t_guess"], options=dict(lower=st["t0"], upper=st["t1"]),
+                         st.t_guess, options=dict(lower=st.t0, upper=st.t1),
                          throw=False, max_steps=64)
-    t_ev = jnp.clip(sol.value, st["t0"], st["t1"])
-    t_ev, x_ev = _polish_event(tab, st["t0"], hs.x, L.f0, args, t_ev, st["idx"],
-                               st["t1"])
-    event = jnp.where(trig, st["idx"], ev.EV_NONE)
-    t_tr = jnp.where(trig, t_ev, st["t1"])
-    x_tr = jnp.where(trig, x_ev, st["y1"])
-    new_hs, kind = apply_transition(hs, x_tr, t_tr, event, st["failure"], L.params,
+    t_ev = jnp.clip(sol.value, st.t0, st.t1)
+    t_ev, x_ev = _polish_event(tab, st.t0, hs.x, L.f0, args, t_ev, st.idx,
+                               st.t1)
+    event = jnp.where(trig, st.idx, ev.EV_NONE)
+    t_tr = jnp.where(trig, t_ev, st.t1)
+    x_tr = jnp.where(trig, x_ev, st.y1)
+    new_hs, kind = apply_transition(hs, x_tr, t_tr, event, st.failure, L.params,
                                     L.setpoints, L.thresholds, TRIG)
     n_td = L.n_td + (kind == KIND_TOUCHDOWN).astype(jnp.int32)
     new_hs = eqx.tree_at(lambda h: h.done, new_hs, new_hs.done | (n_td == n_steps + 1))
@@ -296,10 +324,10 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
                    l.apex_x, l.apex_phi_d),
         L,
         (new_hs, n_td,
-         jnp.where(jnp.isfinite(st["dt_next"]) & (st["dt_next"] > 0), st["dt_next"],
+         jnp.where(jnp.isfinite(st.dt_next) & (st.dt_next > 0), st.dt_next,
                    L.dt),
          ctl.vector_field(new_hs.t, new_hs.x, args_new),
-         st["pid_state"],
+         st.pid_state,
          _event_values(new_hs.t, new_hs.x, args_new),
          jnp.asarray(0, jnp.int32),
          jnp.where(is_apex, new_hs.x, L.apex_x),
@@ -584,8 +612,8 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         sub = lane_layout.unpack(sub_packed)
         sub_st = st_layout.unpack(st_packed)
         # the stage increments of the selected lanes only, `(lanes, stages, 10)`
-        k = rk.increments(fs, sub_st["t1"] - sub_st["t0"])
-        sub_st["k"], sub_st["valid"] = jnp.moveaxis(k, -1, 0), valid
+        k = rk.increments(fs, sub_st.t1 - sub_st.t0)
+        sub_st = dataclasses.replace(sub_st, k=jnp.moveaxis(k, -1, 0), valid=valid)
         sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
             sub, sub_st)
         # a lane that was already done only needs to be reported and refilled
@@ -615,7 +643,7 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         lanes = lane_layout.unpack_soa(packed)
         st, fs = _soa_step(lanes, opts)
         # lanes loaded done (invalid start, padding) also need the finish path
-        need = st["need"] | ((lanes.cell >= 0) & lanes.hs.done)
+        need = st.need | ((lanes.cell >= 0) & lanes.hs.done)
         lanes = _plain_update(lanes, st)
         n_need = jnp.sum(need)
         n_active = jnp.sum(lanes.cell >= 0)
@@ -641,8 +669,8 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
             stats.iterations + 1,
-            stats.busy_lane_iterations + jnp.sum(st["running"] & ~st["need"]) + handled,
-            stats.accepted_steps + jnp.sum(st["running"] & st["keep"] & ~st["need"])
+            stats.busy_lane_iterations + jnp.sum(st.running & ~st.need) + handled,
+            stats.accepted_steps + jnp.sum(st.running & st.keep & ~st.need)
             + handled,
             stats.deferred + jnp.where(go, jnp.maximum(n_need - E, 0), n_need))
         return packed, out, fin_ids, n_fin, head, stats, it + 1

@@ -31,12 +31,8 @@ from .cycles import CycleResult, continue_grid, find_cycles, find_limit_cycle  #
 from .params import Params, Setpoints  # noqa: E402
 from .results import Result  # noqa: E402
 from .return_maps import apex_to_state  # noqa: E402
-from .starts import PAPER_STATES  # noqa: E402
+from .starts import PAPER_STATES, STABLE_GUESS, STABLE_PARAMS, STABLE_SETPOINT  # noqa: E402, F401
 
-#: the stable cycle found by this project (docs/cycles.md), as a Newton guess
-STABLE_PARAMS = {"c": 3800.0, "d_vpp": 0.1}
-STABLE_SETPOINT = (2.5, 0.05)
-STABLE_GUESS = [1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462]
 SECTION8 = ("y_c", "x_f - x_c", "y_f", "theta", "xd_c", "xd_f", "yd_f", "thetad")
 #: extra Newton starts at the paper's set-points (Table I gains): rounded cycles an
 #: earlier, differently seeded multi-start search found (the report counts what this

@@ -167,7 +167,7 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
     each (at those fractions of `xd_c_des`), `n_steps` steps. The other parameters
     stay at `params`. Runs on every local device, `lanes` lanes each (the compiled
     program depends on the lane count and the solver only)."""
-    from .sweep import PoolRunner, SweepStats
+    from .runner import PoolRunner, SweepStats
 
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints

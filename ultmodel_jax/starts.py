@@ -24,6 +24,14 @@ PAPER_STATES = {
 
 START_NAMES = ("diamond", "X", "upright")
 
+#: A stable cycle of this model (docs/cycles.md): with a stiffer swing and a lower VPP
+#: (`STABLE_PARAMS`, the other values Table I) at `STABLE_SETPOINT`, a slow gait at
+#: 1.02 m/s, max |multiplier| 0.770. `STABLE_GUESS`: its apex point, rounded (a Newton
+#: guess, apex section coordinates).
+STABLE_PARAMS = {"c": 3800.0, "d_vpp": 0.1}
+STABLE_SETPOINT = (2.5, 0.05)
+STABLE_GUESS = (1.1352, 0.1553, 0.0616, 0.2452, 1.0187, 1.3762, 2.0665, 0.3121, 1.4462)
+
 
 def upright_state(params: Params, setpoints: Setpoints, foot_clearance=0.05):
     """`upright_start` as a traceable JAX function (vmapped over cells by sweeps)."""

@@ -35,13 +35,11 @@ import threading
 import time
 from collections.abc import Sequence
 
-import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__, compile_cache, engine, rk
+from . import rk
 from .dynamics import STATE_NAMES
 from .engine import Cells
 from .params import (
@@ -56,10 +54,23 @@ from .params import (
     validate,
     with_values,
 )
-from .results import RESULT_LABELS, Result
+from .results import Result
+from .runner import (  # noqa: E402, F401  (the runner, re-exported)
+    _PROGRAMS,
+    _PROGRAMS_LOCK,
+    DEFAULT_LANES,
+    DEFAULT_OPTS,
+    ITERATIONS_PER_CALL,
+    RESULT_FIELDS,
+    TRACES,
+    PoolRunner,
+    SweepStats,
+)
 from .simulation import default_phi_d
 from .solver import SolverOptions
 from .starts import PAPER_STATES, START_NAMES, upright_state
+from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E402, F401
+from .sweep_store import _Progress, _save_npz, _touch, _wait_for  # noqa: E402, F401
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
 SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",)
@@ -157,7 +168,6 @@ class SweepSpec:
 
 
 # The sweeps' solver: Dopri8 at the paper's tolerances (module docstring).
-DEFAULT_OPTS = SolverOptions(solver=diffrax.Dopri8())
 
 
 def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright",
@@ -252,42 +262,6 @@ def _cells(p, s, th, x0, off, phi, *, upright, law) -> Cells:
 
 # ------------------------------------------------------------------ running
 
-
-@dataclasses.dataclass
-class SweepStats:
-    jit_s: float = 0.0  # compilation (or loading it from the cache), all devices
-    run_s: float = 0.0  # wall time of the runs, after compilation
-    cells: int = 0  # cells run here (not resumed)
-    lane_iterations: int = 0
-    busy_lane_iterations: int = 0
-    accepted_steps: int = 0
-    hops: int = 0  # simulated hops: completed steps + the step each fall ended in
-    cells_resumed: int = 0  # cells read back from an interrupted run's parts
-    saves: int = 0  # progress files written
-    programs_loaded: int = 0  # engine programs loaded from the program cache
-    programs_compiled: int = 0  # engine programs traced and compiled
-    devices: int = 1
-    processes: int = 1
-
-    @property
-    def lane_efficiency(self):
-        return self.busy_lane_iterations / max(self.lane_iterations, 1)
-
-    def as_dict(self):
-        d = dataclasses.asdict(self)
-        d["lane_efficiency"] = self.lane_efficiency
-        d["us_per_lane_hop"] = 1e6 * self.run_s / max(self.hops, 1)
-        return d
-
-
-TRACES = {"pool_init": 0, "pool_advance": 0}  # how often the engine was traced
-_PROGRAMS = {}  # compiled engine programs of this process
-_PROGRAMS_LOCK = threading.Lock()
-RESULT_FIELDS = ("steps", "result", "apex_x", "apex_phi_d", "t_end")
-DEFAULT_LANES = 512  # lanes per device
-ITERATIONS_PER_CALL = 2048  # solver iterations per call of the compiled pool step
-
-
 class SweepInterrupted(KeyboardInterrupt):
     """A sweep stopped by Ctrl-C (or a test's stop): what finished is saved. `saved`:
     cells finished (this run and resumed) in the progress folder `parts`, of `total`."""
@@ -296,271 +270,6 @@ class SweepInterrupted(KeyboardInterrupt):
         super().__init__(f"sweep interrupted: {saved} of {total} cells saved"
                          + (f" in {parts}" if parts else " (no --out: nothing kept)"))
         self.saved, self.total, self.parts = saved, total, parts
-
-
-class PoolRunner:
-    """Runs cells on every local device, each device a persistent lane pool
-    (`engine.pool_advance`) fed from one shared queue of pending cells.
-
-    The compiled programs depend only on the lane count, the queue size (both fixed
-    here, not by the grid), the solver options and the device: a sweep of any grid,
-    any number of cells, any `n_steps` and any parameter values runs the same
-    programs (and, with JAX's persistent cache on, loads them from disk). Each device
-    is driven by a host thread: it tops its queue up from the pending cells, runs up to
-    `iterations` solver iterations per call, and reports the runs that finished; the
-    lanes never drain between queues, only at the end of all the work. (A `shard_map`
-    over the devices would be the one-program way, but optimistix's root finder does
-    not trace under it in this JAX version.) A cell's result does not depend on its
-    lane, device or call: its bits are the same in any schedule (tests)."""
-
-    def __init__(self, opts: SolverOptions, lanes: int = DEFAULT_LANES,
-                 queue: int | None = None, devices=None,
-                 iterations: int = ITERATIONS_PER_CALL):
-        if not (isinstance(lanes, (int, np.integer)) and lanes >= 2):
-            raise ValueError(f"lanes must be an int >= 2, got {lanes!r}")
-        self.opts = opts
-        self.devices = list(jax.local_devices() if devices is None else devices)
-        self.nd = len(self.devices)
-        self.lanes = int(lanes)
-        self.queue = self.lanes if queue is None else int(queue)
-        self.iterations = int(iterations)
-
-        def init(c):
-            TRACES["pool_init"] += 1
-            return engine.pool_init(c, self.lanes, opts)
-
-        def advance(pool, q, n, it):
-            TRACES["pool_advance"] += 1
-            return engine.pool_advance(pool, q, n, it, opts)
-
-        self._init, self._advance = jax.jit(init), jax.jit(advance)
-        self._lower_lock = threading.Lock()
-
-    def programs(self, q, n, it, dev, stats: SweepStats | None = None):
-        """The compiled `(init, advance)` programs for `dev`: from this process's
-        memory, else from the program cache (`compile_cache`), else compiled."""
-        key = (self.lanes, self.queue, self.opts, dev.id,
-               str(jax.tree_util.tree_structure(q)))
-        with _PROGRAMS_LOCK:
-            if key in _PROGRAMS:
-                return _PROGRAMS[key]
-        extra = {"lanes": self.lanes, "queue": self.queue,
-                 "opts": repr(self.opts.describe())}
-        init, l1 = compile_cache.compile_program("pool_init", self._init, (q.cells,),
-                                                 dev, extra, self._lower_lock)
-        pool = init(q.cells)  # an example argument of the advance program
-        adv, l2 = compile_cache.compile_program("pool_advance", self._advance,
-                                                (pool, q, n, it), dev, extra,
-                                                self._lower_lock)
-        with _PROGRAMS_LOCK:
-            _PROGRAMS[key] = (init, adv)
-            if stats is not None:
-                stats.programs_loaded += l1 + l2
-                stats.programs_compiled += 2 - l1 - l2
-        return init, adv
-
-    def run(self, build, ids: np.ndarray, n_steps: int, report, stop, stats: SweepStats,
-            on_compiled=None):
-        """Run the cells `ids` (`build(ids)` gives their `Cells`, any length) for
-        `n_steps` steps each. `report(ids, results)` is called (from the device threads,
-        one at a time) with every batch of finished runs (`results`: numpy arrays of
-        `RESULT_FIELDS`); `stop` (a `threading.Event`) ends the run after the calls in
-        flight. `on_compiled()` is called once all devices have their programs."""
-        import queue as queue_mod
-
-        ids = np.asarray(ids, np.int64)
-        # each device's share, cells interleaved (balanced), popped from the end; a
-        # device whose share is used up takes cells from the largest other share
-        pending = [list(ids[d::self.nd][::-1]) for d in range(self.nd)]
-        lock = threading.Lock()
-        compiled = threading.Barrier(self.nd, action=on_compiled)
-        errors = queue_mod.Queue()
-        Q = self.queue
-
-        def build_queue(local):
-            idx = np.zeros(Q, np.int64)
-            idx[:len(local)] = local
-            cells = build(idx)
-            return engine.Queue(cells, jnp.asarray(idx, jnp.int32),
-                                jnp.asarray(len(local), jnp.int32),
-                                jnp.asarray(True))
-
-        def worker(dev):
-            own = pending[self.devices.index(dev)]
-            try:
-                t = time.perf_counter()
-                q = jax.device_put(build_queue([]), dev)
-                n = jax.device_put(jnp.asarray(n_steps, jnp.int32), dev)
-                it = jax.device_put(jnp.asarray(self.iterations, jnp.int32), dev)
-                init, adv = self.programs(q, n, it, dev, stats)
-                pool = init(q.cells)
-                with lock:
-                    stats.jit_s = max(stats.jit_s, time.perf_counter() - t)
-                compiled.wait()
-                local, in_flight = [], 0
-                while not stop.is_set():
-                    with lock:
-                        while len(local) < Q:
-                            src = own if own else max(pending, key=len)
-                            if not src:
-                                break
-                            local.append(src.pop())
-                        more = any(pending)
-                    if not local and in_flight == 0:
-                        break
-                    q = build_queue(local)
-                    q = eqx.tree_at(lambda a: a.more, q, jnp.asarray(more))
-                    pool, fin = adv(pool, jax.device_put(q, dev), n, it)
-                    fin = jax.tree_util.tree_map(np.asarray, fin)
-                    local = local[int(fin.taken):]
-                    in_flight = int(fin.in_flight)
-                    k = int(fin.n)
-                    if k:
-                        report(fin.ids[:k].astype(np.int64),
-                               {f: getattr(fin.result, f)[:k] for f in RESULT_FIELDS})
-                with lock:
-                    for f, v in zip(("lane_iterations", "busy_lane_iterations",
-                                     "accepted_steps"),
-                                    (int(pool.stats.iterations) * self.lanes,
-                                     int(pool.stats.busy_lane_iterations),
-                                     int(pool.stats.accepted_steps)), strict=True):
-                        setattr(stats, f, getattr(stats, f) + v)
-            except BaseException as e:  # reported to the caller's thread
-                errors.put(e)
-                compiled.abort()
-
-        threads = [threading.Thread(target=worker, args=(d,), daemon=True,
-                                    name=f"ultmodel-pool-{d.id}") for d in self.devices]
-        for th in threads:
-            th.start()
-        return threads, errors
-
-    def drive(self, build, ids, n_steps, report, stats, tick=None, stop=None,
-              on_compiled=None):
-        """`run` to the end in the caller's thread, calling `tick()` about every 50 ms;
-        an error in a device thread is raised here; Ctrl-C (or `stop.set()`) stops the
-        device threads after their calls in flight (about a second) and raises
-        `KeyboardInterrupt`."""
-        stop = threading.Event() if stop is None else stop
-        threads, errors = self.run(build, ids, n_steps, report, stop, stats,
-                                   on_compiled=on_compiled)
-        try:
-            while any(th.is_alive() for th in threads):
-                time.sleep(0.05)
-                if not errors.empty():
-                    raise errors.get()
-                if stop.is_set():
-                    raise KeyboardInterrupt
-                if tick is not None:
-                    tick()
-            if not errors.empty():
-                raise errors.get()
-        except BaseException:
-            stop.set()
-            # a call in flight ends within `iterations` (about a second); a thread that
-            # is still compiling cannot be stopped, and is not waited for
-            deadline = time.monotonic() + 3.0
-            for th in threads:
-                th.join(timeout=max(0.0, deadline - time.monotonic()))
-            raise
-        if tick is not None:
-            tick()
-
-
-def _touch(path):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("done\n")
-    os.replace(tmp, path)
-
-
-def _wait_for(ready, what: str, poll: float = 0.2, say_every: float = 60.0):
-    """Poll `ready()`; say on stderr what is awaited every `say_every` seconds."""
-    t0 = last = time.monotonic()
-    while not ready():
-        time.sleep(poll)
-        if time.monotonic() - last >= say_every:
-            last = time.monotonic()
-            print(f"waiting for {what} ({last - t0:.0f} s)", file=sys.stderr, flush=True)
-
-
-def _save_npz(path, **arrays):
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-class _Progress:
-    """The sweep's results and its progress folder `FILE.nc.parts` (if any): finished
-    cells are kept in memory and written as `part_<process>_<n>.npz` files (cell ids
-    and results) at most every `save_s` seconds or `save_cells` cells, atomically, so
-    that a killed run loses at most what finished since."""
-
-    def __init__(self, spec: SweepSpec, parts: str | None, pid: int, save_s: float,
-                 save_cells: int):
-        n = spec.n_cells
-        self.results = {
-            "steps": np.zeros(n, np.int32),
-            "result": np.full(n, Result.NOT_RUN, np.int32),
-            "apex_x": np.full((n, 10), np.nan),
-            "apex_phi_d": np.full(n, np.nan),
-            "t_end": np.full(n, np.nan),
-        }
-        self.done = np.zeros(n, bool)
-        self.parts, self.pid = parts, pid
-        self.save_s, self.save_cells = save_s, save_cells
-        self.unsaved = []  # (ids, results) batches not yet written
-        self.n_unsaved = 0
-        self.last_save = time.monotonic()
-        self.lock = threading.Lock()
-        self.new = 0  # finished here since the last progress-bar update
-        self.saves = 0
-
-    def load_parts(self) -> int:
-        """Read the finished cells of an interrupted run; returns how many. Files that
-        cannot be read (a crash while one was written) are skipped: their cells run
-        again."""
-        count = 0
-        for name in sorted(os.listdir(self.parts)):
-            if not (name.startswith("part_") and name.endswith(".npz")):
-                continue
-            try:
-                with np.load(os.path.join(self.parts, name)) as z:
-                    ids = z["ids"]
-                    res = {k: z[k] for k in self.results}
-            except Exception:  # noqa: BLE001  (a partial file: its cells run again)
-                continue
-            new = ~self.done[ids]
-            for k, v in res.items():
-                self.results[k][ids[new]] = v[new]
-            self.done[ids[new]] = True
-            count += int(new.sum())
-        self.saves = sum(n.startswith(f"part_{self.pid}_") for n in os.listdir(self.parts))
-        return count
-
-    def report(self, ids, res):
-        with self.lock:
-            for k, v in res.items():
-                self.results[k][ids] = v
-            self.done[ids] = True
-            self.unsaved.append((ids, res))
-            self.n_unsaved += len(ids)
-            self.new += len(ids)
-
-    def maybe_save(self, force=False):
-        with self.lock:
-            due = (self.n_unsaved >= self.save_cells
-                   or time.monotonic() - self.last_save >= self.save_s)
-            if self.parts is None or not self.unsaved or not (force or due):
-                return
-            batches, self.unsaved, self.n_unsaved = self.unsaved, [], 0
-            self.last_save = time.monotonic()
-            k = self.saves
-            self.saves += 1
-        ids = np.concatenate([b[0] for b in batches])
-        res = {f: np.concatenate([b[1][f] for b in batches]) for f in self.results}
-        _save_npz(os.path.join(self.parts, f"part_{self.pid}_{k:06d}.npz"), ids=ids,
-                  **res)
 
 
 def steps_to_fall(
@@ -716,87 +425,3 @@ def steps_to_fall(
     return ds, stats
 
 
-# ------------------------------------------------------------------ output
-
-
-def versions() -> dict:
-    import diffrax
-    import equinox
-    import optimistix
-
-    return {"ultmodel_jax": __version__, "jax": jax.__version__,
-            "diffrax": diffrax.__version__, "equinox": equinox.__version__,
-            "optimistix": optimistix.__version__, "numpy": np.__version__}
-
-
-def to_dataset(spec: SweepSpec, results: dict):
-    import xarray as xr
-
-    dims = tuple(n for n, _ in spec.axes)
-    shape = spec.shape
-    coords = {n: (n, v, {"units": UNITS.get(n, "")}) for n, v in spec.axes}
-    coords["state"] = ("state", list(STATE_NAMES))
-    codes = sorted(RESULT_LABELS)
-    ds = xr.Dataset(
-        {
-            "steps_to_fall": (dims, results["steps"].reshape(shape).astype(np.int32),
-                              {"long_name": f"steps completed before a fall (max "
-                                            f"{spec.n_steps})"}),
-            "result": (dims, results["result"].reshape(shape).astype(np.int32),
-                       {"long_name": "why the run stopped",
-                        "flag_values": np.array(codes, np.int32),
-                        "flag_meanings": " ".join(RESULT_LABELS[c] for c in codes)}),
-            "apex_state": (dims + ("state",), results["apex_x"].reshape(shape + (10,)),
-                           {"long_name": "last apex state of a step (NaN: none)"}),
-            "apex_phi_d": (dims, results["apex_phi_d"].reshape(shape),
-                           {"long_name": "phi_d at the last apex", "units": "rad"}),
-            "t_end": (dims, results["t_end"].reshape(shape),
-                      {"long_name": "time at which the run ended", "units": "s"}),
-        },
-        coords=coords,
-    )
-    attrs = {"title": "ULT-model steps-to-fall map", "complete": 1,
-             "n_steps": spec.n_steps, "start": spec.start,
-             "start_state": json.dumps(None if spec.state is None else
-                                       [float(x) for x in spec.state]),
-             "axes": " ".join(dims), "config": json.dumps(spec.config(), sort_keys=True),
-             "versions": json.dumps(versions(), sort_keys=True),
-             "result_codes": json.dumps({RESULT_LABELS[c]: c for c in codes})}
-    for k, v in as_dict(spec.params, spec.setpoints, spec.thresholds).items():
-        attrs[f"param_{k}"] = v
-    for k, v in spec.opts.describe().items():
-        attrs[f"solver_{k}"] = v
-    for k, v in versions().items():
-        attrs[f"version_{k}"] = v
-    ds.attrs.update(attrs)
-    return ds
-
-
-def write_dataset(ds, out: str):
-    """Write atomically (temporary file, then rename): `out` exists only when whole.
-    netCDF3 through SciPy, which writes byte-identical files for identical data."""
-    tmp = out + ".tmp"
-    ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
-    os.replace(tmp, out)
-
-
-def open_sweep(path: str):
-    """Open a finished sweep file (refuses a partial one)."""
-    import xarray as xr
-
-    if not os.path.exists(path):
-        if os.path.isdir(path + ".parts"):
-            raise ValueError(f"{path} is not complete (partial results in {path}.parts); "
-                             "rerun the same sweep command to finish it")
-        raise ValueError(f"no such sweep file: {path}")
-    if os.path.isdir(path):
-        raise ValueError(f"{path} is a directory, not a sweep file")
-    try:
-        ds = xr.open_dataset(path, engine="scipy").load()
-    except Exception as e:  # noqa: BLE001  (xarray/SciPy raise many kinds)
-        raise ValueError(f"{path} is not a netCDF sweep file written by `ultmodel sweep` "
-                         f"(unreadable: truncated, or another format; "
-                         f"{type(e).__name__})") from None
-    if int(ds.attrs.get("complete", 0)) != 1 or "steps_to_fall" not in ds:
-        raise ValueError(f"{path} is not a complete ultmodel sweep")
-    return ds

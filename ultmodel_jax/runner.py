@@ -1,0 +1,260 @@
+"""The device runner shared by sweeps and the gain screen: one persistent lane pool
+per local device (`engine.pool_advance`), fed from one queue of pending cells by a
+host thread per device (`PoolRunner`), with the engine's compiled programs kept in
+memory and in the program cache (`compile_cache`). It owns the engine's default
+solver (`DEFAULT_OPTS`) and lane count (`DEFAULT_LANES`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+import time
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import compile_cache, engine
+from .solver import SolverOptions
+
+#: the engine's default solver: Dopri8 at the paper's tolerances (docs/solvers.md)
+DEFAULT_OPTS = SolverOptions(solver=diffrax.Dopri8())
+#: the sweep engine's solvers on offer (by diffrax name)
+SWEEP_SOLVERS = ("Tsit5", "Dopri5", "Dopri8")
+
+
+def solver_options(name: str, rtol: float = 1e-9, atol: float = 1e-10) -> SolverOptions:
+    """`SolverOptions` for the diffrax solver `name` (one of `SWEEP_SOLVERS`)."""
+    if name not in SWEEP_SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SWEEP_SOLVERS)}, got {name!r}")
+    return SolverOptions(solver=getattr(diffrax, name)(), rtol=rtol, atol=atol)
+
+
+def use_all_cpu_cores():
+    """Split the host CPU into one JAX device per core (sweeps run one lane pool per
+    device) unless the user set XLA_FLAGS' device count, and let XLA:CPU's vectoriser
+    use 512-bit vectors unless the user chose a width (`prefer_vector_width` is a
+    preference: on a CPU without AVX-512 LLVM keeps to the widths it has; the
+    measurement is in docs/developer.md). Only effective before JAX starts its
+    backends (a no-op after)."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():  # too late (e.g. main() called in-process)
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        flags += f" --xla_force_host_platform_device_count={n}"
+    if "xla_cpu_prefer_vector_width" not in flags:
+        flags += " --xla_cpu_prefer_vector_width=512"
+    os.environ["XLA_FLAGS"] = flags.strip()
+
+
+@dataclasses.dataclass
+class SweepStats:
+    jit_s: float = 0.0  # compilation (or loading it from the cache), all devices
+    run_s: float = 0.0  # wall time of the runs, after compilation
+    cells: int = 0  # cells run here (not resumed)
+    lane_iterations: int = 0
+    busy_lane_iterations: int = 0
+    accepted_steps: int = 0
+    hops: int = 0  # simulated hops: completed steps + the step each fall ended in
+    cells_resumed: int = 0  # cells read back from an interrupted run's parts
+    saves: int = 0  # progress files written
+    programs_loaded: int = 0  # engine programs loaded from the program cache
+    programs_compiled: int = 0  # engine programs traced and compiled
+    devices: int = 1
+    processes: int = 1
+
+    @property
+    def lane_efficiency(self):
+        return self.busy_lane_iterations / max(self.lane_iterations, 1)
+
+    def as_dict(self):
+        d = dataclasses.asdict(self)
+        d["lane_efficiency"] = self.lane_efficiency
+        d["us_per_lane_hop"] = 1e6 * self.run_s / max(self.hops, 1)
+        return d
+
+
+TRACES = {"pool_init": 0, "pool_advance": 0}  # how often the engine was traced
+_PROGRAMS = {}  # compiled engine programs of this process
+_PROGRAMS_LOCK = threading.Lock()
+RESULT_FIELDS = ("steps", "result", "apex_x", "apex_phi_d", "t_end")
+DEFAULT_LANES = 512  # lanes per device
+ITERATIONS_PER_CALL = 2048  # solver iterations per call of the compiled pool step
+
+
+class PoolRunner:
+    """Runs cells on every local device, each device a persistent lane pool
+    (`engine.pool_advance`) fed from one shared queue of pending cells.
+
+    The compiled programs depend only on the lane count, the queue size (both fixed
+    here, not by the grid), the solver options and the device: a sweep of any grid,
+    any number of cells, any `n_steps` and any parameter values runs the same
+    programs (and, with JAX's persistent cache on, loads them from disk). Each device
+    is driven by a host thread: it tops its queue up from the pending cells, runs up to
+    `iterations` solver iterations per call, and reports the runs that finished; the
+    lanes never drain between queues, only at the end of all the work. (A `shard_map`
+    over the devices would be the one-program way, but optimistix's root finder does
+    not trace under it in this JAX version.) A cell's result does not depend on its
+    lane, device or call: its bits are the same in any schedule (tests)."""
+
+    def __init__(self, opts: SolverOptions, lanes: int = DEFAULT_LANES,
+                 queue: int | None = None, devices=None,
+                 iterations: int = ITERATIONS_PER_CALL):
+        if not (isinstance(lanes, (int, np.integer)) and lanes >= 2):
+            raise ValueError(f"lanes must be an int >= 2, got {lanes!r}")
+        self.opts = opts
+        self.devices = list(jax.local_devices() if devices is None else devices)
+        self.nd = len(self.devices)
+        self.lanes = int(lanes)
+        self.queue = self.lanes if queue is None else int(queue)
+        self.iterations = int(iterations)
+
+        def init(c):
+            TRACES["pool_init"] += 1
+            return engine.pool_init(c, self.lanes, opts)
+
+        def advance(pool, q, n, it):
+            TRACES["pool_advance"] += 1
+            return engine.pool_advance(pool, q, n, it, opts)
+
+        self._init, self._advance = jax.jit(init), jax.jit(advance)
+        self._lower_lock = threading.Lock()
+
+    def programs(self, q, n, it, dev, stats: SweepStats | None = None):
+        """The compiled `(init, advance)` programs for `dev`: from this process's
+        memory, else from the program cache (`compile_cache`), else compiled."""
+        key = (self.lanes, self.queue, self.opts, dev.id,
+               str(jax.tree_util.tree_structure(q)))
+        with _PROGRAMS_LOCK:
+            if key in _PROGRAMS:
+                return _PROGRAMS[key]
+        extra = {"lanes": self.lanes, "queue": self.queue,
+                 "opts": repr(self.opts.describe())}
+        init, l1 = compile_cache.compile_program("pool_init", self._init, (q.cells,),
+                                                 dev, extra, self._lower_lock)
+        pool = init(q.cells)  # an example argument of the advance program
+        adv, l2 = compile_cache.compile_program("pool_advance", self._advance,
+                                                (pool, q, n, it), dev, extra,
+                                                self._lower_lock)
+        with _PROGRAMS_LOCK:
+            _PROGRAMS[key] = (init, adv)
+            if stats is not None:
+                stats.programs_loaded += l1 + l2
+                stats.programs_compiled += 2 - l1 - l2
+        return init, adv
+
+    def run(self, build, ids: np.ndarray, n_steps: int, report, stop, stats: SweepStats,
+            on_compiled=None):
+        """Run the cells `ids` (`build(ids)` gives their `Cells`, any length) for
+        `n_steps` steps each. `report(ids, results)` is called (from the device threads,
+        one at a time) with every batch of finished runs (`results`: numpy arrays of
+        `RESULT_FIELDS`); `stop` (a `threading.Event`) ends the run after the calls in
+        flight. `on_compiled()` is called once all devices have their programs."""
+        import queue as queue_mod
+
+        ids = np.asarray(ids, np.int64)
+        # each device's share, cells interleaved (balanced), popped from the end; a
+        # device whose share is used up takes cells from the largest other share
+        pending = [list(ids[d::self.nd][::-1]) for d in range(self.nd)]
+        lock = threading.Lock()
+        compiled = threading.Barrier(self.nd, action=on_compiled)
+        errors = queue_mod.Queue()
+        Q = self.queue
+
+        def build_queue(local):
+            idx = np.zeros(Q, np.int64)
+            idx[:len(local)] = local
+            cells = build(idx)
+            return engine.Queue(cells, jnp.asarray(idx, jnp.int32),
+                                jnp.asarray(len(local), jnp.int32),
+                                jnp.asarray(True))
+
+        def worker(dev):
+            own = pending[self.devices.index(dev)]
+            try:
+                t = time.perf_counter()
+                q = jax.device_put(build_queue([]), dev)
+                n = jax.device_put(jnp.asarray(n_steps, jnp.int32), dev)
+                it = jax.device_put(jnp.asarray(self.iterations, jnp.int32), dev)
+                init, adv = self.programs(q, n, it, dev, stats)
+                pool = init(q.cells)
+                with lock:
+                    stats.jit_s = max(stats.jit_s, time.perf_counter() - t)
+                compiled.wait()
+                local, in_flight = [], 0
+                while not stop.is_set():
+                    with lock:
+                        while len(local) < Q:
+                            src = own if own else max(pending, key=len)
+                            if not src:
+                                break
+                            local.append(src.pop())
+                        more = any(pending)
+                    if not local and in_flight == 0:
+                        break
+                    q = build_queue(local)
+                    q = eqx.tree_at(lambda a: a.more, q, jnp.asarray(more))
+                    pool, fin = adv(pool, jax.device_put(q, dev), n, it)
+                    fin = jax.tree_util.tree_map(np.asarray, fin)
+                    local = local[int(fin.taken):]
+                    in_flight = int(fin.in_flight)
+                    k = int(fin.n)
+                    if k:
+                        report(fin.ids[:k].astype(np.int64),
+                               {f: getattr(fin.result, f)[:k] for f in RESULT_FIELDS})
+                with lock:
+                    for f, v in zip(("lane_iterations", "busy_lane_iterations",
+                                     "accepted_steps"),
+                                    (int(pool.stats.iterations) * self.lanes,
+                                     int(pool.stats.busy_lane_iterations),
+                                     int(pool.stats.accepted_steps)), strict=True):
+                        setattr(stats, f, getattr(stats, f) + v)
+            except BaseException as e:  # reported to the caller's thread
+                errors.put(e)
+                compiled.abort()
+
+        threads = [threading.Thread(target=worker, args=(d,), daemon=True,
+                                    name=f"ultmodel-pool-{d.id}") for d in self.devices]
+        for th in threads:
+            th.start()
+        return threads, errors
+
+    def drive(self, build, ids, n_steps, report, stats, tick=None, stop=None,
+              on_compiled=None):
+        """`run` to the end in the caller's thread, calling `tick()` about every 50 ms;
+        an error in a device thread is raised here; Ctrl-C (or `stop.set()`) stops the
+        device threads after their calls in flight (about a second) and raises
+        `KeyboardInterrupt`."""
+        stop = threading.Event() if stop is None else stop
+        threads, errors = self.run(build, ids, n_steps, report, stop, stats,
+                                   on_compiled=on_compiled)
+        try:
+            while any(th.is_alive() for th in threads):
+                time.sleep(0.05)
+                if not errors.empty():
+                    raise errors.get()
+                if stop.is_set():
+                    raise KeyboardInterrupt
+                if tick is not None:
+                    tick()
+            if not errors.empty():
+                raise errors.get()
+        except BaseException:
+            stop.set()
+            # a call in flight ends within `iterations` (about a second); a thread that
+            # is still compiling cannot be stopped, and is not waited for
+            deadline = time.monotonic() + 3.0
+            for th in threads:
+                th.join(timeout=max(0.0, deadline - time.monotonic()))
+            raise
+        if tick is not None:
+            tick()
+
+
