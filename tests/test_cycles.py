@@ -109,8 +109,8 @@ def test_new_values_do_not_recompile_newton(cycle):
     # parameter or set-point values (arrays) or the guess
     from ultmodel_jax import cycles
 
-    n = cycles.newton_fixed_point._cached._cache_size()
+    n = cycles.TRACES["newton"]
     c2 = find_limit_cycle(u.Params(c=3810.0, K=0.16), u.Setpoints(2.55, 0.051),
                           z0=cycle.z)
     assert c2.result == CycleResult.CONVERGED
-    assert cycles.newton_fixed_point._cached._cache_size() == n
+    assert n >= 1 and cycles.TRACES["newton"] == n

@@ -8,6 +8,7 @@ Subcommands: `simulate`, `gait`, `animate`. Common options: `--xd-des`, `--l0-de
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -151,15 +152,27 @@ def _state(args, p, s):
     return start_state(name, p, s), name
 
 
-def _run(args):
-    from .simulation import dense_trajectory, simulate
+@dataclasses.dataclass
+class _Run:
+    """The simulation a command asked for, with what it was run on."""
+
+    params: Params
+    setpoints: Setpoints
+    thresholds: Thresholds
+    x0: np.ndarray
+    start: str  # the start's name ("state" for an explicit --state)
+    sim: object  # simulation.Simulation
+
+
+def _run(args) -> _Run:
+    from .simulation import simulate
 
     p, s, t = _model(args)
     x0, start = _state(args, p, s)
     if args.steps < 1:
         raise CLIError(f"--steps must be >= 1, got {args.steps}")
     sim = simulate(x0, p, s, n_steps=args.steps, phi_d0=args.phi_d, thresholds=t)
-    return p, s, t, x0, start, sim, dense_trajectory
+    return _Run(p, s, t, x0, start, sim)
 
 
 def _events_json(sim):
@@ -170,7 +183,10 @@ def _events_json(sim):
 
 
 def cmd_simulate(args):
-    p, s, t, x0, start, sim, dense_trajectory = _run(args)
+    from .simulation import dense_trajectory
+
+    r = _run(args)
+    p, s, t, x0, start, sim = r.params, r.setpoints, r.thresholds, r.x0, r.start, r.sim
     traj = None
     if args.dense_dt is not None:
         if not args.dense_dt > 0:
@@ -213,9 +229,11 @@ def cmd_simulate(args):
 
 def cmd_gait(args):
     from .plotting import gait_figure
+    from .simulation import dense_trajectory
 
     check_out(args.out, exts="image")
-    p, s, t, x0, start, sim, dense_trajectory = _run(args)
+    r = _run(args)
+    p, s, sim = r.params, r.setpoints, r.sim
     tr = dense_trajectory(sim, p, s, dt=args.dt)
     fig = gait_figure(sim, tr, p, s, step=args.cycle)
     fig.savefig(args.out, dpi=args.dpi, bbox_inches="tight")
@@ -230,9 +248,11 @@ def cmd_gait(args):
 
 def cmd_animate(args):
     from .plotting import animate
+    from .simulation import dense_trajectory
 
     check_out(args.out, exts=(".gif", ".mp4"))
-    p, s, t, x0, start, sim, dense_trajectory = _run(args)
+    r = _run(args)
+    p, s, sim = r.params, r.setpoints, r.sim
     tr = dense_trajectory(sim, p, s, dt=1e-3)
     try:
         n = animate(tr, p, args.out, fps=args.fps, speed=args.speed)
@@ -451,7 +471,8 @@ def cmd_tune(args):
                         iterations=args.iterations, max_iterations=args.max_iterations,
                         learning_rate=args.learning_rate,
                         target_radius=args.target_radius, progress=progress,
-                        screen_progress=not args.json)
+                        screen_progress=not args.json,
+                        log=None if args.json else (lambda m: print(m, flush=True)))
     except NoCycleError as e:  # no result (exit 3), said plainly
         msg = _cli_names(str(e))
         if args.json:

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cycles import CycleResult, LimitCycle, _to_cycle, newton_fixed_point
+from .cycles import CycleResult, LimitCycle, _solve_newton, _to_cycle
 from .params import (
     PARAM_NAMES,
     SETPOINT_NAMES,
@@ -135,8 +135,8 @@ def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None =
         dz = _tangent(z, jnp.asarray(v_from, jnp.float64), name, p0, s0, thresholds,
                       cycle.section, opts)
         p, s = _replace(params, setpoints, name, jnp.asarray(v_to, jnp.float64))
-        fp = newton_fixed_point(z + dz * (v_to - v_from), p, s, thresholds,
-                                section=cycle.section, opts=opts, tol=tol)
+        fp = _solve_newton(z + dz * (v_to - v_from), p, s, thresholds, cycle.section,
+                           opts, tol, 30)
         return _to_cycle(fp, cycle.section, tol)
 
     for v in np.asarray(values, float):

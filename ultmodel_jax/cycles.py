@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import threading
 
 import equinox as eqx
 import jax
@@ -97,10 +98,46 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
     return _newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps)
 
 
-@eqx.filter_jit
-def _multi_newton(Z0, params, setpoints, thresholds, section, opts, tol, max_steps):
-    return jax.vmap(lambda z: _newton(z, params, setpoints, thresholds, section, opts,
-                                      tol, max_steps))(Z0)
+# The library's own Newton calls (`find_limit_cycle`, `find_cycles`, continuation) run
+# one jitted program per static configuration (section, solver options, tolerance,
+# step limit), counted in `TRACES` (tests: new values never retrace). Their
+# executables are not kept whole on disk as the engine's are: forward-mode
+# differentiation of diffrax's event root finder puts two Python callbacks (equinox's
+# runtime checks) into the program, and `serialize_executable` cannot pickle those;
+# JAX's persistent cache still skips their XLA compile on a warm start.
+TRACES = {"newton": 0, "multi_newton": 0}  # how often each program was traced
+_JITTED = {}  # (name, static configuration) -> jitted function
+_LOCK = threading.Lock()
+
+
+def _program(name, static, fn, args):
+    """`fn(*args)` through one `jax.jit` per `(name, static)`."""
+    with _LOCK:
+        jitted = _JITTED.get((name, static))
+        if jitted is None:
+            def traced(*a):
+                TRACES[name] += 1
+                return fn(*a)
+
+            jitted = _JITTED[(name, static)] = jax.jit(traced)
+    return jitted(*args)
+
+
+def _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps):
+    """`newton_fixed_point` for the library's calls (see `_program`)."""
+    static = (section, opts, float(tol), int(max_steps))
+    return _program("newton", static,
+                    lambda z, p, s, t: _newton(z, p, s, t, *static),
+                    (jnp.asarray(z0, jnp.float64), params, setpoints, thresholds))
+
+
+def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
+                        max_steps):
+    """Newton from every row of `Z0` at once (`jax.vmap`; see `_program`)."""
+    static = (section, opts, float(tol), int(max_steps))
+    return _program("multi_newton", static,
+                    lambda Z, p, s, t: jax.vmap(lambda z: _newton(z, p, s, t, *static))(Z),
+                    (jnp.asarray(Z0, jnp.float64), params, setpoints, thresholds))
 
 
 @dataclasses.dataclass
@@ -231,8 +268,7 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
                                 x0=np.asarray(x), phi_d0=float(phi_d), warmup_steps=1,
                                 tol=tol,
                                 max_steps=max_steps, opts=opts)
-    fp = newton_fixed_point(z0, params, setpoints, thresholds, section=section, opts=opts,
-                            tol=tol, max_steps=max_steps)
+    fp = _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps)
     return _to_cycle(fp, section, tol)
 
 
@@ -275,7 +311,8 @@ def _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_ste
     if len(guesses):
         Z0 = np.concatenate([np.asarray(guesses, float).reshape(-1, 9), Z0])
     Z0 = jnp.asarray(Z0)
-    fps = _multi_newton(Z0, params, setpoints, thresholds, "apex", opts, tol, max_steps)
+    fps = _solve_multi_newton(Z0, params, setpoints, thresholds, "apex", opts, tol,
+                              max_steps)
     out = []
     conv = np.asarray(fps.converged)
     for i in np.flatnonzero(conv):

@@ -39,7 +39,7 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
               screen_candidates: int = 5, check_steps: int = 100,
               perturbation: float = 0.075, iterations=None, max_iterations: int = 300,
               learning_rate: float | None = None, target_radius: float | None = None,
-              progress=None, screen_progress: bool = False) -> GaitTuning:
+              progress=None, screen_progress: bool = False, log=None) -> GaitTuning:
     """Tune `gains` to a stable cycle at `setpoints` (the `ultmodel tune` job).
 
     The start is the cycle near `z0`, or the least unstable cycle a multi-start Newton
@@ -47,8 +47,10 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
     screen comes first and the gradient steps start from the best screened cycles
     (`screen_candidates` at most). `check_steps > 0`: simulate that many steps from
     the cycle's apex lowered by `perturbation`, before and after (apex section).
-    `progress(step)` is called after every optimiser step. Raises `ValueError` on bad
-    input, `NoCycleError` when there is no cycle to start from."""
+    `progress(step)` is called after every optimiser step; `screen_progress` shows
+    the screen's progress bar; `log(message)` gets a line per screened candidate
+    tried. Raises `ValueError` on bad input, `NoCycleError` when there is no cycle to
+    start from."""
     from .cycles import find_cycles, find_limit_cycle
     from .perturbation import survival_check
     from .screen import DEFAULT_BOX, screen_and_tune
@@ -93,7 +95,7 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
             params, setpoints, thresholds, gains=gains, objective=objective,
             before=(c0, v0), n_samples=screen, seed=seed, candidates=screen_candidates,
             check_steps=check_steps, perturbation=perturbation, progress=screen_progress,
-            tune_progress=progress, **kw)
+            tune_progress=progress, log=log, **kw)
         if res is None:
             raise NoCycleError(f"the screen of {screen} gain sets found no cycle to tune "
                                f"from ({summary['survivors']} survivors); try a larger "

@@ -285,7 +285,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                     n_samples: int = 12000, box: dict | None = None, seed: int = 0,
                     candidates: int = 5, check_steps: int = 100,
                     perturbation: float = 0.075, target_radius: float = 0.9,
-                    progress: bool = False, tune_progress=None, lanes: int = 512,
+                    progress: bool = False, tune_progress=None, log=None, lanes: int = 512,
                     **tune_kw):
     """Screen the gains (`screen_gains` over `box`, default `DEFAULT_BOX` for the
     screenable names in `gains`), find the survivors' cycles (`screen_cycles`), rank
@@ -299,7 +299,8 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     survivor had a cycle. `before=(LimitCycle, speed)`, the cycle of `params` itself,
     becomes the result's "before" (default: the screened start's). `summary` (JSON-able)
     holds the screen's counts, the candidates, every tuning tried and its check.
-    `progress`: a tqdm bar for the screen and a line per tried candidate;
+    `progress`: a tqdm bar for the screen; `log(message)`: called with a line per
+    tried candidate (the command line passes `print`);
     `tune_progress(TuneStep)`: called after every tuning step."""
     from .perturbation import survival_check
     from .tuning import tune_gains
@@ -328,9 +329,9 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     for c in cands[:candidates]:
         pc, _, _ = with_values(params, setpoints,
                                **{n: jnp.asarray(v) for n, v in c.gains.items()})
-        if progress:
-            print(f"tuning from screened gain set {c.index}: max|lambda| "
-                  f"{c.cycle.spectral_radius:.4f}, speed {c.speed:.3f}", flush=True)
+        if log is not None:
+            log(f"tuning from screened gain set {c.index}: max|lambda| "
+                f"{c.cycle.spectral_radius:.4f}, speed {c.speed:.3f}")
         res = tune_gains(pc, setpoints, thresholds, z0=c.cycle.z, gains=gains,
                          objective=objective, section="apex",
                          target_radius=target_radius, progress=tune_progress, **tune_kw)
