@@ -6,8 +6,9 @@ implicit function theorem.
 - `newton_fixed_point(z0, ...)`: `optimistix.Newton` (Jacobian by `jax.jacfwd`, LU
   solve by lineax) from one guess;
 - `find_limit_cycle(params, setpoints, z0=... | x0=... | n_starts=...)`: from a guess,
-  from the state after simulating some steps, or by a vmapped multi-start search;
-- `find_cycles(params, setpoints, n_starts=...)`: every distinct cycle of a vmapped
+  from the state after simulating some steps, or by a multi-start search (`lax.map`
+  over the starts);
+- `find_cycles(params, setpoints, n_starts=...)`: every distinct cycle of a
   multi-start Newton (one sampler, `_wide_guesses`, serves both searches);
 - `cycle_sensitivity`, `continue_cycle`, `continue_grid`: in `continuation` (the
   implicit function theorem), re-exported here.
@@ -133,10 +134,16 @@ def _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_ste
 
 def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
                         max_steps):
-    """Newton from every row of `Z0` at once (`jax.vmap`; see `_program`)."""
+    """Newton from every row of `Z0`, one after the other in one program (`lax.map`;
+    see `_program`). Not `jax.vmap`: batched, a `cond` inside the solves runs both of
+    its branches for every start, and with the return maps' segments in a `lax.scan`
+    a branch not taken handed non-finite values to a linear solve inside the
+    derivative of diffrax's event root finder, whose check then raised (measured at
+    the paper's point, Table I gains, 17 wide starts)."""
     static = (section, opts, float(tol), int(max_steps))
     return _program("multi_newton", static,
-                    lambda Z, p, s, t: jax.vmap(lambda z: _newton(z, p, s, t, *static))(Z),
+                    lambda Z, p, s, t: jax.lax.map(lambda z: _newton(z, p, s, t, *static),
+                                                   Z),
                     (jnp.asarray(Z0, jnp.float64), params, setpoints, thresholds))
 
 
@@ -215,7 +222,7 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
     """A limit cycle of the return map on `section`.
 
     Starts: `z0` (section coordinates); else `x0` (a flight state), simulated for
-    `warmup_steps` steps and taken at its last section crossing; else a vmapped
+    `warmup_steps` steps and taken at its last section crossing; else a
     multi-start Newton from `n_starts` wide random apex guesses (`find_cycles`),
     the converged cycle with the smallest spectral radius (on another section: that
     cycle carried there by one step, then Newton there); when no start converged, a
@@ -294,7 +301,7 @@ def find_cycles(params: Params | None = None, setpoints: Setpoints | None = None
                 thresholds: Thresholds | None = None, *, n_starts: int = 64,
                 seed: int = 0, guesses=(), tol: float = 1e-11, max_steps: int = 30,
                 opts: SolverOptions | None = None) -> list:
-    """All distinct converged apex cycles a vmapped multi-start Newton finds from
+    """All distinct converged apex cycles a multi-start Newton finds from
     `n_starts` wide random guesses (plus any given `guesses`), sorted by spectral
     radius (may be empty)."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
