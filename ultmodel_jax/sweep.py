@@ -56,8 +56,6 @@ from .params import (
 )
 from .results import Result
 from .runner import (  # noqa: E402, F401  (the runner, re-exported)
-    _PROGRAMS,
-    _PROGRAMS_LOCK,
     DEFAULT_LANES,
     DEFAULT_OPTS,
     ITERATIONS_PER_CALL,
@@ -70,7 +68,7 @@ from .simulation import default_phi_d
 from .solver import SolverOptions
 from .starts import PAPER_STATES, START_NAMES, upright_state
 from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E402, F401
-from .sweep_store import _Progress, _save_npz, _touch, _wait_for  # noqa: E402, F401
+from .sweep_store import _Progress, _touch, _wait_for  # noqa: E402
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
 SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",)
