@@ -36,6 +36,9 @@ def run_cli(args, capsys):
 #: rounded: a gain set whose cycle is stable
 TUNED = {"c": 1776.118, "b": 104.6454, "K": 0.171497, "phi0": 1.301825,
          "d_vpp": 0.16170, "delta": 0.554725, "b_leg": 640.6224}
+#: its apex point (docs/tuning/tune_screen_5.0_0.087.json, `z_after`, rounded)
+TUNED_Z = (1.0846885, 0.2392489, 0.0974057, -0.0674573, 5.0719047, 7.1046143,
+           0.6930872, 1.0670369, 1.2748198)
 
 
 #: the notebooks' folder

@@ -104,9 +104,11 @@ def _ev(fn, direction):
     return fn
 
 
-def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12):
+def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12,
+                 dense=None):
     """Reference simulation. Returns a list of events `(kind, t, state, phi_d)` and the
-    final result label (same labels as the package)."""
+    final result label (same labels as the package). `dense`: a list that gets
+    `(t_start, t_end, solution)` of every segment (scipy dense output)."""
     x = np.array(x0, float)
     phi_d = p.phi0 + p.K * (p.xd_c_des - x[5]) if phi_d0 is None else phi_d0
     t = 0.0
@@ -142,7 +144,8 @@ def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12)
         evs = [m[1] for m in main] + falls
         sol = solve_ivp(lambda tt, y, pd=phi_d, st=stance: rhs(tt, y, p, pd, st),
                         (t, t_phase + p.t_phase_max), x, method="DOP853",
-                        rtol=rtol, atol=atol, events=evs)
+                        rtol=rtol, atol=atol, events=evs,
+                        dense_output=dense is not None)
         if sol.status == -1:
             return out, "solver_failed"
         # earliest event
@@ -153,6 +156,8 @@ def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12)
                     best = (i, te[0], sol.y_events[i][0])
         if best is None:
             return out, "stance_too_long" if stance else "flight_too_long"
+        if dense is not None:
+            dense.append((t, best[1], sol.sol))
         i, t, x = best
         if i >= len(main):
             return out, ["trunk_low", "hip_below_ground", "trunk_tilt"][i - len(main)]
@@ -184,3 +189,35 @@ def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12)
             apex_pending = False
             if n_td > 0:
                 out.append(("apex", t, x, phi_d))
+
+
+def cycle_posture_ref(x0, p: RefParams, phi_d0, rtol=1e-12, atol=1e-12):
+    """Trunk inclination over one apex-to-apex cycle from the apex state `x0`:
+    `(mean, min, max, period)`, the mean by adaptive quadrature of the dense output,
+    the extremes by a bounded scalar search around the best of 2000 samples per
+    segment."""
+    from scipy.integrate import quad
+    from scipy.optimize import minimize_scalar
+
+    dense = []
+    events, _ = simulate_ref(x0, p, 1, phi_d0=phi_d0, rtol=rtol, atol=atol, dense=dense)
+    t_end = next(t for kind, t, _, _ in events if kind == "apex")
+    pieces = [(a, min(b, t_end), f) for a, b, f in dense if a < t_end]
+    total = sum(quad(lambda t, f=f: f(t)[4], a, b, epsabs=1e-13, epsrel=1e-13,
+                     limit=200)[0] for a, b, f in pieces)
+    ext = []
+    for sign in (1.0, -1.0):
+        best = -math.inf
+        for a, b, f in pieces:
+            ts = np.linspace(a, b, 2000)
+            th = sign * f(ts)[4]
+            j = int(np.argmax(th))
+            lo, hi = ts[max(j - 1, 0)], ts[min(j + 1, len(ts) - 1)]
+            if hi > lo:
+                r = minimize_scalar(lambda t, f=f, sg=sign: -sg * f(t)[4], bounds=(lo, hi),
+                                    method="bounded", options={"xatol": 1e-12})
+                best = max(best, th[j], -r.fun)
+            else:
+                best = max(best, th[j])
+        ext.append(sign * best)
+    return total / t_end, ext[1], ext[0], t_end

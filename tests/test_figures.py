@@ -70,3 +70,10 @@ def test_fixed_point_cli_finds_the_cycle_at_the_papers_point(capsys):
                            u.SolverOptions())
     assert np.max(np.abs(np.asarray(r.z) - z)) <= 1e-9
     assert found["spectral_radius"] > 1.0  # spec section 7: no stable gait, Table I
+    # its trunk inclination over the period (rad), as the posture module measures it
+    from ultmodel_jax.posture import cycle_posture
+
+    po = cycle_posture(z, u.Params(), u.Setpoints(5.0, 0.087)).as_json()
+    assert found["posture"] == pytest.approx(po, abs=1e-12)
+    assert found["posture"]["min_theta"] < found["posture"]["mean_theta"] < \
+        found["posture"]["max_theta"]

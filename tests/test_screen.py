@@ -12,6 +12,7 @@ from helpers import TUNED
 
 import ultmodel_jax as u
 from ultmodel_jax import screen as sc
+from ultmodel_jax.posture import PostureBand
 from ultmodel_jax.return_maps import return_map
 from ultmodel_jax.solver import SolverOptions
 from ultmodel_jax.starts import upright_start
@@ -76,3 +77,15 @@ def test_screen_cells_equal_simulate_and_survivors_have_cycles():
         assert np.max(np.abs(np.asarray(r.z) - c.cycle.z)) <= 1e-9
         assert c.cycle.spectral_radius < 1.0
         assert math.isfinite(c.speed) and 4.0 < c.speed < 6.0
+    # every cycle carries its posture; the tuned gait's neighbours lean back (about
+    # -10 deg on average), so a posture filter that wants an upright trunk (0 to 15
+    # deg, no slack) drops every survivor before Newton, and one around their own
+    # posture keeps them
+    for c in cands:
+        assert -0.25 < float(c.cycle.posture.mean_theta) < -0.1
+        assert c.as_json()["posture"] == c.cycle.posture.as_json()
+    assert sc.screen_cycles(res, u.Params(), S, posture=PostureBand(),
+                            posture_slack=0.0) == []
+    lean = PostureBand(mean_min=-0.3, mean_max=-0.05, theta_min=-0.6, theta_max=0.1)
+    kept = sc.screen_cycles(res, u.Params(), S, posture=lean, posture_slack=0.0)
+    assert [c.index for c in kept] == [c.index for c in cands]

@@ -24,20 +24,30 @@ from helpers import strict_json
 import ultmodel_jax as u
 from ultmodel_jax import tuning as tn
 from ultmodel_jax.cycles import find_limit_cycle
+from ultmodel_jax.posture import PostureBand, cycle_posture
 from ultmodel_jax.starts import STABLE_GUESS
 
 P = u.Params(c=3800.0, d_vpp=0.1)
 S = u.Setpoints(2.5, 0.05)
 GUESS = list(STABLE_GUESS)
 GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta")
+# a posture band the stable cycle here violates on three sides (its mean inclination is
+# 0.170 rad, its range 0.073 .. 0.246 rad), so that the posture term and its gradient
+# are not zero
+BAND = PostureBand(mean_min=0.2, mean_max=0.3, theta_min=0.1, theta_max=0.2)
 # every term on (the compiled program depends only on which terms are on, not on the
-# weights, so every test here and the CLI test share one compilation)
-OB_ALL = tn.Objective.parse("stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
-                            perturbation=0.01)
-# the same structure weighted for stability alone (robustness weight 0 would drop the
-# term and change the program, so it stays on with a tiny weight)
-OB = tn.Objective.parse("stability,robustness=1e-9,margin=0.1,fold=0.1",
-                        perturbation=0.01)
+# weights or the band, so every test here and the CLI test share one compilation)
+OB_ALL = tn.Objective.parse(
+    "stability,speed=10,robustness=0.5,margin=0.1,fold=0.1,posture=0.2",
+    perturbation=0.01, posture_band=BAND)
+# the same structure weighted for stability alone (a weight of 0 would drop a term and
+# change the program, so robustness and posture stay on with a tiny weight)
+OB = tn.Objective.parse("stability,robustness=1e-9,margin=0.1,fold=0.1,posture=1e-9",
+                        perturbation=0.01, posture_band=BAND)
+# the posture term alone (the others weighted 1e-12), for its own gradient check
+OB_POSTURE = tn.Objective.parse(
+    "stability=1e-12,speed=1e-12,robustness=1e-12,margin=1e-12,fold=1e-12,posture=1",
+    perturbation=0.01, posture_band=BAND)
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +118,37 @@ def test_objective_gradient_matches_finite_differences(cycle):
     fdz = _richardson(zstar, u0, h)
     dz = np.asarray(dz)
     np.testing.assert_allclose(dz, fdz, rtol=1e-5, atol=1e-6 * np.max(np.abs(dz)))
+
+
+def test_posture_term_and_its_gradient(cycle):
+    prob = tn.make_problem(P, S, gains=GAINS, objective=OB_POSTURE)
+    u0 = np.zeros(len(GAINS))
+    n_programs = tn._value_and_grad._cached._cache_size()
+    aux, grad, _ = tn._value_and_grad(prob, jnp.asarray(u0), jnp.asarray(cycle.z))
+    assert tn._value_and_grad._cached._cache_size() == n_programs  # OB_ALL's program
+    # the term is the band's squared violations in units of POSTURE_SCALE, from the
+    # cycle's posture (the same numbers as the cycle's own record)
+    po = aux.posture
+    ref = cycle_posture(cycle.z, P, S)
+    for n in ("mean_theta", "min_theta", "max_theta", "soft_min_theta",
+              "soft_max_theta"):
+        assert float(getattr(po, n)) == pytest.approx(float(getattr(ref, n)), abs=1e-9)
+    assert float(po.soft_min_theta) < float(po.min_theta) < BAND.theta_min
+    assert float(po.soft_max_theta) > float(po.max_theta) > BAND.theta_max
+    assert float(po.mean_theta) < BAND.mean_min
+    want = ((BAND.mean_min - float(po.mean_theta)) ** 2
+            + (BAND.theta_min - float(po.soft_min_theta)) ** 2
+            + (float(po.soft_max_theta) - BAND.theta_max) ** 2) / tn.POSTURE_SCALE**2
+    assert float(aux.posture_violation) == pytest.approx(want, rel=1e-12)
+    assert float(aux.total) == pytest.approx(want, rel=1e-9)
+
+    def obj(uu):
+        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0].total
+
+    g = np.asarray(grad)
+    assert np.max(np.abs(g)) > 1e-2
+    fd = _richardson(obj, u0, 1e-4)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))
 
 
 def test_reparametrisation_keeps_ranges():
@@ -205,10 +246,14 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
 
     box = {n: (v * 0.99, v * 1.01, "linear") for n, v in TUNED.items() if n in GAINS}
     p, s5 = u.Params(b_leg=TUNED["b_leg"]), u.Setpoints(5.0, 0.087)
+    # OB_ALL's posture band is far from these gaits' (they lean back): a posture slack
+    # of 1.5 rad lets the screen's posture filter pass them
     kw = dict(gains=GAINS, objective=OB_ALL, box=box, n_samples=2, candidates=1,
-              check_steps=5, perturbation=0.075, max_iterations=3, lanes=4)
+              check_steps=5, perturbation=0.075, max_iterations=3, lanes=4,
+              posture_slack=1.5)
     res, summary = sc.screen_and_tune(p, s5, **kw)
     assert summary["survivors"] >= 1 and summary["cycles"] >= 1
+    assert summary["posture_filter"] == {**BAND.as_json(), "slack": 1.5}
     assert len(summary["tried"]) == 1
     assert res is not None and summary["start"]["index"] == summary["tried"][0]["index"]
     start = summary["start"]
@@ -243,6 +288,7 @@ def test_tune_cli_json(capsys):
                             # the terms of tests/test_tuning.py (one compilation)
                             "--objective",
                             "stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
+                            "--posture", "0.2:0.3", "--posture-range", "0.1:0.2",
                             "--perturbation", "0.01", "--check-steps", "3", "--json"],
                            capsys)
     assert code == 0
@@ -264,6 +310,10 @@ def test_tune_cli_json(capsys):
                                     n_steps=3)
         assert d["check"][when] == {"steps": int(sim.steps_completed),
                                     "result": u.Result(int(sim.result)).label}
+        # the cycle's posture (rad), as the posture module measures it
+        assert set(d[f"posture_{when}"]) == {"mean_theta", "min_theta", "max_theta"}
+        po = cycle_posture(z, p, u.Setpoints(2.5, 0.05)).as_json()
+        assert d[f"posture_{when}"] == pytest.approx(po, abs=1e-10)
     code, _, err = run_cli(["tune", "--gains", "m_c", "--z0", z0], capsys)
     assert code == 2 and "cannot tune 'm_c'" in err
     code, _, err = run_cli(["tune", "--objective", "speedy", "--z0", z0], capsys)
@@ -272,3 +322,9 @@ def test_tune_cli_json(capsys):
     assert code == 2 and "--screen must be >= 0" in err
     code, _, err = run_cli(["tune", "--gains", "xd_c_des", "--z0", z0], capsys)
     assert code == 2 and "varies gains of" in err
+    code, _, err = run_cli(["tune", "--posture", "0.1", "--z0", z0], capsys)
+    assert code == 2 and "--posture must be MIN:MAX in rad, got '0.1'" in err
+    code, _, err = run_cli(["tune", "--posture-range", "0.3:0.1", "--z0", z0], capsys)
+    assert code == 2 and "theta_min 0.3 > theta_max 0.1" in err
+    code, _, err = run_cli(["tune", "--posture", "0:2", "--z0", z0], capsys)
+    assert code == 2 and "mean_max must be a finite angle in (-pi/2, pi/2)" in err

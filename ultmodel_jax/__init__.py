@@ -33,6 +33,7 @@ _LAZY = {
     "cycle_sensitivity": "cycles", "continue_cycle": "cycles", "continue_grid": "cycles",
     "tune_gains": "tuning", "Objective": "tuning", "perturbed_survival": "perturbation",
     "screen_gains": "screen", "screen_and_tune": "screen",
+    "cycle_posture": "posture", "PostureBand": "posture",
     "apex_map": "return_maps", "touchdown_map": "return_maps",
     "liftoff_map": "return_maps", "return_map": "return_maps",
 }

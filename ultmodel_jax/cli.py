@@ -431,7 +431,15 @@ def cmd_fixed_point(args):
         print(f"spectral radius {out['spectral_radius']:.4f}: "
               f"{'stable' if out['stable'] else 'not stable'} "
               f"({out['structural_zeros']} multipliers structurally zero)")
+        if cyc.posture is not None:
+            print("trunk inclination over the period: " + _posture_text(cyc.posture))
     return 0
+
+
+def _posture_text(p) -> str:
+    d = p.degrees()
+    return (f"mean {d['mean_theta']:+.2f} deg, range {d['min_theta']:+.2f} .. "
+            f"{d['max_theta']:+.2f} deg (positive: forward lean)")
 
 
 def _cli_names(msg: str) -> str:
@@ -443,6 +451,23 @@ def _cli_names(msg: str) -> str:
                      ("the tuned gains name", "--gains names")):
         msg = msg.replace(lib, cli)
     return msg
+
+
+def _objective(args, Objective):
+    """The tuning objective of `--objective`, `--posture`, `--posture-range`: a band
+    given turns the posture term on (weight 1 unless `--objective` weighs it)."""
+    import dataclasses
+
+    from .posture import PostureBand
+
+    ob = Objective.parse(args.objective, perturbation=args.perturbation)
+    if args.posture is None and args.posture_range is None:
+        return ob
+    try:
+        band = PostureBand.parse(args.posture, args.posture_range)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    return dataclasses.replace(ob, posture=ob.posture or 1.0, posture_band=band)
 
 
 def cmd_tune(args):
@@ -459,7 +484,7 @@ def cmd_tune(args):
                   f"speed {st.speed:6.3f}", flush=True)
 
     try:
-        objective = Objective.parse(args.objective, perturbation=args.perturbation)
+        objective = _objective(args, Objective)
         z0 = _z0(args) if args.z0 is not None else None
         if args.screen > 0 and not args.json:
             print(f"screening {args.screen} gain sets (4 upright starts each, 100 "
@@ -501,6 +526,9 @@ def cmd_tune(args):
               f"{out['spectral_radius_after']:.4f}; mean speed "
               f"{out['speed_before']:.3f} -> {out['speed_after']:.3f} m/s "
               f"(desired {float(s.xd_c_des):.3f})")
+        if res.posture_before is not None and res.posture_after is not None:
+            print(f"trunk inclination before: {_posture_text(res.posture_before)}")
+            print(f"trunk inclination after:  {_posture_text(res.posture_after)}")
         if "check" in out:
             c = out["check"]
             print(f"{c['n_steps']}-step simulation from the apex lowered by "
@@ -666,6 +694,16 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--objective", default="stability,speed=10,margin=0.1",
                     help="weighted terms stability, speed, robustness, margin, fold, e.g. "
                          "'stability,speed=10' (default stability,speed=10,margin=0.1)")
+    tp.add_argument("--posture", default=None, metavar="MIN:MAX",
+                    help="keep the cycle's time-weighted mean trunk inclination in "
+                         "[MIN, MAX] rad (positive: forward lean); turns the posture "
+                         "term on (weight 1 unless --objective gives posture=W); "
+                         "default: off; the band alone defaults to 0:0.2618 (0 to 15 "
+                         "deg)")
+    tp.add_argument("--posture-range", default=None, metavar="MIN:MAX",
+                    help="with the posture term: keep the inclination over the whole "
+                         "cycle in [MIN, MAX] rad (default -0.1745:0.5236, -10 to 30 "
+                         "deg)")
     tp.add_argument("--iterations", type=int, default=None,
                     help="optimiser steps; default: until max|lambda| <= "
                          "--target-radius (and the speed within 2 %% when tracked)")

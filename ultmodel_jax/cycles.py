@@ -165,6 +165,8 @@ class LimitCycle:
     # a multi-start search's starts that did not converge, by why: the return map's
     # result label (a fall at the last iterate) or "newton_not_converged"
     failures: dict | None = None
+    # trunk inclination over the period (`posture.Posture`), where computed
+    posture: object | None = None
 
     @property
     def most_common_failure(self) -> tuple[str, int] | None:
@@ -195,6 +197,7 @@ class LimitCycle:
             "stable": self.stable,
             "result": self.result.label,
             "failures": self.failures,
+            "posture": None if self.posture is None else self.posture.as_json(),
         }
 
 
@@ -218,7 +221,8 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
                      thresholds: Thresholds | None = None, *, section: str = "apex",
                      z0=None, x0=None, phi_d0=None, warmup_steps: int = 3,
                      n_starts: int = 32, seed: int = 0, tol: float = 1e-11,
-                     max_steps: int = 30, opts: SolverOptions | None = None) -> LimitCycle:
+                     max_steps: int = 30, opts: SolverOptions | None = None,
+                     posture: bool = True) -> LimitCycle:
     """A limit cycle of the return map on `section`.
 
     Starts: `z0` (section coordinates); else `x0` (a flight state), simulated for
@@ -227,7 +231,9 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
     the converged cycle with the smallest spectral radius (on another section: that
     cycle carried there by one step, then Newton there); when no start converged, a
     result `NO_CYCLE_FOUND` with NaN numbers and `failures` (why the starts failed).
-    Converged means `|P(z) - z| <= 10 tol` (default 1e-10)."""
+    Converged means `|P(z) - z| <= 10 tol` (default 1e-10). `posture`: a converged
+    cycle carries its trunk inclination over the period (`LimitCycle.posture`,
+    `posture.cycle_posture`; one more compiled program)."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if section not in SECTIONS:
         raise ValueError(f"unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
@@ -267,16 +273,28 @@ def find_limit_cycle(params: Params | None = None, setpoints: Setpoints | None =
                               failures=failures)
         best = found[0]
         if section == "apex":
-            return best
+            return _with_posture(best, params, setpoints, thresholds, opts, posture)
         from .return_maps import apex_to_state
 
         x, phi_d = apex_to_state(jnp.asarray(best.z))
         return find_limit_cycle(params, setpoints, thresholds, section=section,
                                 x0=np.asarray(x), phi_d0=float(phi_d), warmup_steps=1,
-                                tol=tol,
-                                max_steps=max_steps, opts=opts)
+                                tol=tol, max_steps=max_steps, opts=opts,
+                                posture=posture)
     fp = _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps)
-    return _to_cycle(fp, section, tol)
+    return _with_posture(_to_cycle(fp, section, tol), params, setpoints, thresholds, opts,
+                         posture)
+
+
+def _with_posture(c: LimitCycle, params, setpoints, thresholds, opts, posture):
+    """`c` with its posture (`posture.cycle_posture`) where it converged and
+    `posture` is True."""
+    if not posture or c.result != CycleResult.CONVERGED:
+        return c
+    from .posture import cycle_posture
+
+    return dataclasses.replace(c, posture=cycle_posture(
+        c.z, params, setpoints, thresholds, section=c.section, opts=opts))
 
 
 def _wide_guesses(n, params, setpoints, rng):

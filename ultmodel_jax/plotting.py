@@ -78,7 +78,9 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
                 step: int = 0, n_captures: int = 9):
     """Stick-figure captures over one cycle (touchdown `step` to touchdown `step + 1`,
     or to where the run ended) above hip torque, trunk height, leg length and trunk
-    inclination against time; stance shaded grey."""
+    inclination against time; stance shaded grey. The inclination panel marks the
+    upright (0) and the time-weighted mean over the shown cycle (trapezoidal rule on
+    the plotted samples), with its range in the panel's label."""
     td_t = np.asarray(sim.touchdown.t)
     td_v = np.asarray(sim.touchdown.valid)
     if step >= len(td_v) or not td_v[step]:
@@ -141,6 +143,14 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
         a.grid(alpha=0.3)
         if k == 2:
             a.axhline(float(params.l0), color="tab:blue", ls=":", lw=1)
+        if k == 3 and t[-1] > t[0]:
+            mean = float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)) / (t[-1] - t[0]))
+            a.axhline(0.0, color="0.5", ls=":", lw=1)
+            a.axhline(mean, color="tab:green", ls="--", lw=1.2)
+            a.text(0.995, 0.95, f"mean {mean:+.1f} deg, range {y.min():+.1f} .. "
+                   f"{y.max():+.1f} deg (+ = forward lean)", transform=a.transAxes,
+                   ha="right", va="top", fontsize=8, color="tab:green",
+                   bbox=dict(facecolor="white", alpha=0.85, lw=0))
         if k < 3:
             a.tick_params(labelbottom=False)
     a.set_xlabel("time since touchdown (s)  [shaded blue: stance]")

@@ -41,6 +41,19 @@ SECTIONS = {
 }
 
 
+class SegmentLog(eqx.Module):
+    """The segments of one return of a map, stacked (one row per segment, in order):
+    where and when each started, when it ended, and its phase and controller memory.
+    A segment that did not run (a flight without an apex, or after a fall) has
+    `t1 == t0`. Read by `posture.map_posture` to integrate along the cycle."""
+
+    x0: jnp.ndarray  # (n, 10) state at the segment's start (after any reset)
+    t0: jnp.ndarray  # (n,) s
+    t1: jnp.ndarray  # (n,) s
+    phi_d: jnp.ndarray  # (n,) rad
+    stance: jnp.ndarray  # (n,) bool
+
+
 class MapResult(eqx.Module):
     z: jnp.ndarray  # coordinates on the section after one cycle
     result: jnp.ndarray  # int32 Result: COMPLETED if the cycle returned to the section
@@ -49,6 +62,7 @@ class MapResult(eqx.Module):
     phi_d: jnp.ndarray  # rad, controller memory at the return
     x_liftoff: jnp.ndarray  # (10,) state at the cycle's lift-off (its first one)
     phi_d_liftoff: jnp.ndarray  # rad, phi_d of the swing after that lift-off
+    segments: SegmentLog  # the return's segments (posture integrals, figures)
 
 
 # ----------------------------------------------------------------- coordinates
@@ -110,8 +124,8 @@ def _segments(hs: HybridState, if_apex, liftoff_after, params, setpoints, thresh
     compiled program, not one per segment: a third of the map's trace and compile
     time). Segment `i` runs only where `if_apex[i]` is False or the segment before it
     ended at an apex; `advance` is `_advance_if` with `do` True, bit for bit.
-    Returns `(state, kind of the last segment, state after segment liftoff_after)`
-    (`liftoff_after = -1`: the start state)."""
+    Returns `(state, kind of the last segment, state after segment liftoff_after,
+    SegmentLog)` (`liftoff_after = -1`: the start state)."""
     flags = jnp.asarray(if_apex)
     idx = jnp.arange(len(if_apex))
 
@@ -122,17 +136,18 @@ def _segments(hs: HybridState, if_apex, liftoff_after, params, setpoints, thresh
         new, k = _advance_if(hs, do, params, setpoints, thresholds, opts)
         lo = jax.tree_util.tree_map(lambda a, b: jnp.where(i == liftoff_after, a, b),
                                     new, lo)
-        return (new, lo, k), None
+        return (new, lo, k), (hs.x, hs.t, new.t, hs.phi_d, hs.stance)
 
-    (hs, lo, kind), _ = jax.lax.scan(body, (hs, hs, jnp.asarray(-1, jnp.int32)),
-                                     (flags, idx))
-    return hs, kind, lo
+    (hs, lo, kind), (x0, t0, t1, phi_d, stance) = jax.lax.scan(
+        body, (hs, hs, jnp.asarray(-1, jnp.int32)), (flags, idx))
+    return hs, kind, lo, SegmentLog(x0=x0, t0=t0, t1=t1, phi_d=phi_d, stance=stance)
 
 
-def _finish(hs: HybridState, ok, z, lo: HybridState):
+def _finish(hs: HybridState, ok, z, lo: HybridState, log: SegmentLog):
     result = jnp.where(hs.done, hs.code, jnp.where(ok, Result.COMPLETED, Result.NO_APEX))
     return MapResult(z=z, result=result.astype(jnp.int32), period=hs.t, x=hs.x,
-                     phi_d=hs.phi_d, x_liftoff=lo.x, phi_d_liftoff=lo.phi_d)
+                     phi_d=hs.phi_d, x_liftoff=lo.x, phi_d_liftoff=lo.phi_d,
+                     segments=log)
 
 
 def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
@@ -141,9 +156,9 @@ def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapR
     x, phi_d = apex_to_state(z)
     hs = flight_start(x, 0.0, phi_d)
     # touchdown, lift-off, apex (or touchdown)
-    hs, kind, lo = _segments(hs, (False, False, False), 1, params, setpoints,
+    hs, kind, lo, log = _segments(hs, (False, False, False), 1, params, setpoints,
                              thresholds, opts)
-    return _finish(hs, kind == KIND_APEX, state_to_apex(hs.x, hs.phi_d), lo)
+    return _finish(hs, kind == KIND_APEX, state_to_apex(hs.x, hs.phi_d), lo, log)
 
 
 def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
@@ -152,9 +167,9 @@ def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) ->
     x, phi_d = touchdown_to_state(z, params, setpoints)
     hs = stance_start(x, 0.0, phi_d)
     # lift-off, apex or touchdown, touchdown if the one before was an apex
-    hs, _, lo = _segments(hs, (False, False, True), 0, params, setpoints, thresholds,
+    hs, _, lo, log = _segments(hs, (False, False, True), 0, params, setpoints, thresholds,
                           opts)
-    return _finish(hs, jnp.asarray(True), state_to_touchdown(hs.x), lo)
+    return _finish(hs, jnp.asarray(True), state_to_touchdown(hs.x), lo, log)
 
 
 def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapResult:
@@ -166,9 +181,9 @@ def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> M
     hs = eqx.tree_at(lambda h: (h.done, h.code), hs,
                      (bad, jnp.where(bad, Result.INVALID_START, hs.code).astype(jnp.int32)))
     # apex or touchdown, touchdown if the one before was an apex, lift-off
-    hs, _, lo = _segments(hs, (False, True, False), -1, params, setpoints, thresholds,
+    hs, _, lo, log = _segments(hs, (False, True, False), -1, params, setpoints, thresholds,
                           opts)
-    return _finish(hs, jnp.asarray(True), state_to_liftoff(hs.x, hs.phi_d), lo)
+    return _finish(hs, jnp.asarray(True), state_to_liftoff(hs.x, hs.phi_d), lo, log)
 
 
 MAPS = {"apex": apex_map, "touchdown": touchdown_map, "liftoff": liftoff_map}

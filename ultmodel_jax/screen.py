@@ -11,7 +11,10 @@ before it is stable (docs/tuning.md). The screen looks elsewhere:
    set survives when one of its starts completes all `n_steps` steps: it has an
    attractor that catches that start.
 2. `screen_cycles` runs Newton from each survivor's last apex state and returns the
-   cycles it converges to, with their multipliers and mean speeds, best first.
+   cycles it converges to, with their multipliers, mean speeds and postures, best
+   first. Given a posture band, it first drops the survivors whose trunk inclination
+   over one return from that apex state (`posture.cycle_posture`) lies outside the
+   band widened by `posture_slack`, before Newton runs for them.
 
 Gradient tuning then starts from these cycles (`ultmodel tune --screen N`). Every claim
 about a screened or tuned cycle is checked by simulation
@@ -41,6 +44,7 @@ from .params import (
     validate,
     with_values,
 )
+from .posture import PostureBand, cycle_posture, violation
 from .results import Result
 from .return_maps import to_section
 from .simulation import default_phi_d
@@ -106,9 +110,11 @@ class Candidate:
     speed: float
 
     def as_json(self) -> dict:
+        po = self.cycle.posture
         return {"index": self.index, "gains": self.gains,
                 "spectral_radius": self.cycle.spectral_radius, "speed": self.speed,
-                "z": [float(v) for v in self.cycle.z]}
+                "z": [float(v) for v in self.cycle.z],
+                "posture": None if po is None else po.as_json()}
 
 
 def check_box(box: dict) -> dict:
@@ -251,12 +257,27 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
                   jit_s=stats.jit_s)
 
 
+#: rad: how far outside the posture band a survivor may lean and still go on to Newton
+#: and the gradient steps (which move the posture by degrees)
+POSTURE_SLACK = 0.1
+
+
+def _widened(band: PostureBand, slack: float) -> PostureBand:
+    lim = math.pi / 2 - 1e-9
+    return PostureBand(max(band.mean_min - slack, -lim), min(band.mean_max + slack, lim),
+                       max(band.theta_min - slack, -lim), min(band.theta_max + slack, lim))
+
+
 def screen_cycles(screen: Screen, params: Params | None = None,
                   setpoints: Setpoints | None = None, thresholds: Thresholds | None = None,
-                  *, max_survivors: int = 64, opts: SolverOptions | None = None) -> list:
+                  *, max_survivors: int = 64, opts: SolverOptions | None = None,
+                  posture: PostureBand | None = None,
+                  posture_slack: float = POSTURE_SLACK) -> list:
     """Newton (apex section) from the last apex state of each survivor (at most
     `max_survivors`, those of the slowest start first: a survivor may have several);
-    the converged cycles as `Candidate`s, sorted by spectral radius."""
+    the converged cycles as `Candidate`s, sorted by spectral radius. `posture`: only
+    the survivors whose posture over one return from that state lies in the band
+    widened by `posture_slack` rad on every side go on to Newton."""
     from .tuning import cycle_speed
 
     params = Params() if params is None else params
@@ -272,6 +293,9 @@ def screen_cycles(screen: Screen, params: Params | None = None,
                                    jnp.asarray(screen.apex_phi_d[i, k])))
         if not np.all(np.isfinite(z0)):
             continue
+        if posture is not None and not _widened(posture, posture_slack).contains(
+                cycle_posture(z0, p, setpoints, thresholds, opts=opts)):
+            continue
         cyc = find_limit_cycle(p, setpoints, thresholds, z0=z0, opts=opts)
         if cyc.result != CycleResult.CONVERGED:
             continue
@@ -286,7 +310,7 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                     candidates: int = 5, check_steps: int = 100,
                     perturbation: float = 0.075, target_radius: float = 0.9,
                     progress: bool = False, tune_progress=None, log=None, lanes: int = 512,
-                    **tune_kw):
+                    posture_slack: float = POSTURE_SLACK, **tune_kw):
     """Screen the gains (`screen_gains` over `box`, default `DEFAULT_BOX` for the
     screenable names in `gains`), find the survivors' cycles (`screen_cycles`), rank
     them (stable first, then the smallest speed error), and tune `gains` by gradient
@@ -301,7 +325,9 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     holds the screen's counts, the candidates, every tuning tried and its check.
     `progress`: a tqdm bar for the screen; `log(message)`: called with a line per
     tried candidate (the command line passes `print`);
-    `tune_progress(TuneStep)`: called after every tuning step."""
+    `tune_progress(TuneStep)`: called after every tuning step. With a posture term in
+    the objective, the survivors are filtered by its band (`screen_cycles`,
+    `posture_slack`) and the posture's violation joins the ranking."""
     from .perturbation import survival_check
     from .tuning import tune_gains
 
@@ -316,14 +342,29 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
         box = {n: DEFAULT_BOX[n] for n in names}
     sc = screen_gains(params, setpoints, thresholds, box=box, n_samples=n_samples,
                       seed=seed, progress=progress, lanes=lanes)
-    cands = screen_cycles(sc, params, setpoints, thresholds)
+    band = None
+    if objective is not None and getattr(objective, "posture", 0) > 0:
+        band = objective.posture_band
+    cands = screen_cycles(sc, params, setpoints, thresholds, posture=band,
+                          posture_slack=posture_slack)
     xd = float(setpoints.xd_c_des)
-    cands.sort(key=lambda c: max(c.cycle.spectral_radius, target_radius)
-               + abs(c.speed / xd - 1))
+
+    def rank(c):
+        r = max(c.cycle.spectral_radius, target_radius) + abs(c.speed / xd - 1)
+        if band is not None and c.cycle.posture is not None:
+            from .tuning import POSTURE_SCALE
+
+            r += float(violation(band.as_array(), c.cycle.posture,
+                                 smooth=False)) / POSTURE_SCALE**2
+        return r
+
+    cands.sort(key=rank)
     summary = {"n_samples": int(n_samples), "names": names, "seed": seed,
                "box": {n: list(v) for n, v in sc.box.items()},
                "start_speeds": list(sc.start_speeds), "seconds": sc.seconds,
                "survivors": len(sc.survivors()), "cycles": len(cands),
+               "posture_filter": None if band is None else {
+                   **band.as_json(), "slack": posture_slack},
                "candidates": [c.as_json() for c in cands[:candidates]], "tried": []}
     best = None
     for c in cands[:candidates]:
@@ -360,9 +401,10 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
             res, values_before={n: float(getattr(params if n in PARAM_NAMES
                                                  else setpoints, n)) for n in gains},
             cycle_before=before[0], speed_before=float(before[1]),
-            objective_before=math.nan)
+            objective_before=math.nan,
+            posture_before=cycle_posture(before[0].z, params, setpoints, thresholds))
     return res, summary
 
 
-__all__ = ["DEFAULT_BOX", "Candidate", "Screen", "check_box", "sample_box",
+__all__ = ["DEFAULT_BOX", "POSTURE_SLACK", "Candidate", "Screen", "check_box", "sample_box",
            "screen_and_tune", "screen_cycles", "screen_gains"]

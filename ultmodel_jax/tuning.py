@@ -51,6 +51,11 @@ Objective terms (weights in `Objective`; a weight of 0 drops the term):
 - `fold`: `-log |det(I - DP)| = -sum log |1 - lambda_i|`, a barrier against a multiplier
   reaching +1, where the cycle family folds in gain space and Newton loses it (seen
   when tuning the paper's cycle at (5.0, 0.087): a real multiplier at 0.997 stops it).
+- `posture`: keeps the trunk upright: the squared violations of the posture band
+  (`posture.PostureBand`: the time-weighted mean inclination in `[mean_min, mean_max]`,
+  the smooth extremes over the cycle in `[theta_min, theta_max]`) in units of
+  `POSTURE_SCALE` (0.05 rad, about 3 deg): 0 inside the band, `(v / 0.05)^2` for a
+  violation of `v` rad (`posture.map_posture`: exact quadrature along the cycle).
 """
 
 from __future__ import annotations
@@ -80,6 +85,8 @@ from .params import (
     with_values,
 )
 from .perturbation import perturb_apex, perturbed_start, perturbed_survival, survival_check
+from .posture import Posture, PostureBand, cycle_posture, map_posture
+from .posture import violation as band_violation
 from .results import Result
 from .return_maps import SECTIONS, from_section, return_map
 from .solver import SolverOptions
@@ -95,7 +102,9 @@ _LOGISTIC = ("phi0", "delta", "l0_des")
 ZERO_START = {"b_leg": 1.0, "c": 1.0, "b": 1.0, "K": 0.01, "d_vpp": 0.01}
 
 
-WEIGHTS = ("stability", "speed", "robustness", "margin", "fold")
+WEIGHTS = ("stability", "speed", "robustness", "margin", "fold", "posture")
+#: rad: a posture violation of this size costs 1 (the term is (violation / scale)^2)
+POSTURE_SCALE = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,9 +116,11 @@ class Objective:
     robustness: float = 0.0
     margin: float = 0.0
     fold: float = 0.0
+    posture: float = 0.0
     perturbation: float = 0.075  # relative lowering of the apex height y_c
     robustness_hops: int = 3
     gelfand_squarings: int = 5  # k = 2**5 = 32
+    posture_band: PostureBand = PostureBand()  # the posture term's bounds (rad)
 
     def __post_init__(self):
         for name in WEIGHTS:
@@ -125,6 +136,9 @@ class Objective:
         if not (isinstance(self.robustness_hops, int) and self.robustness_hops >= 1):
             raise ValueError(f"robustness_hops must be an int >= 1, got "
                              f"{self.robustness_hops!r}")
+        if not isinstance(self.posture_band, PostureBand):
+            raise ValueError(f"posture_band must be a posture.PostureBand, got "
+                             f"{self.posture_band!r}")
         if not (isinstance(self.gelfand_squarings, int) and 1 <= self.gelfand_squarings
                 <= 8):
             raise ValueError(f"gelfand_squarings must be an int in [1, 8], got "
@@ -239,6 +253,8 @@ class TuneAux(eqx.Module):
     contraction: jnp.ndarray  # robustness term (NaN when not weighted)
     liftoff_acceleration: jnp.ndarray  # margin term's foot acceleration (NaN: off)
     fold: jnp.ndarray  # -log |det(I - DP)|
+    posture: Posture  # the cycle's posture (NaN when the posture term is off)
+    posture_violation: jnp.ndarray  # the posture term before weighting (NaN: off)
 
 
 class _Problem(eqx.Module):
@@ -253,6 +269,7 @@ class _Problem(eqx.Module):
     setpoints: Setpoints
     thresholds: Thresholds
     weights: jnp.ndarray  # the objective's weights in WEIGHTS order (no recompile)
+    band: jnp.ndarray  # the posture band (mean_min, mean_max, theta_min, theta_max)
 
     def models(self, u):
         return _apply(_values(u, self.names, self.ref, self.params), self.params,
@@ -325,12 +342,20 @@ class _Problem(eqx.Module):
             contraction = jnp.where(
                 ok, jnp.log(jnp.linalg.norm(zk - z) / d0) / ob.robustness_hops, jnp.inf)
             total = total + w["robustness"] * contraction
+        nan = jnp.asarray(jnp.nan, jnp.float64)
+        posture = Posture(nan, nan, nan, nan, nan, nan)
+        violation = nan
+        if ob.posture > 0:
+            posture = map_posture(r, p, s, self.opts)
+            violation = band_violation(self.band, posture) / POSTURE_SCALE**2
+            total = total + w["posture"] * violation
         residual = jnp.max(jnp.abs(jax.lax.stop_gradient(r.z - z)))
         aux = TuneAux(total=total, z=z, residual=residual, iterations=iters,
                       map_result=r.result, jacobian=J, period=r.period, speed=v,
                       speed_error=speed_err, gelfand=rho_s,
                       contraction=jnp.asarray(contraction, jnp.float64),
-                      liftoff_acceleration=jnp.asarray(lift, jnp.float64), fold=fold)
+                      liftoff_acceleration=jnp.asarray(lift, jnp.float64), fold=fold,
+                      posture=posture, posture_violation=violation)
         return (total, z), jax.tree_util.tree_map(jax.lax.stop_gradient, aux)
 
     def value_and_grad(self, u, z0):
@@ -365,6 +390,9 @@ class TuneStep:
     speed: float
     values: dict
     learning_rate: float
+    # the trial cycle's exact posture (rad: mean_theta, min_theta, max_theta) when the
+    # posture term is on, else None
+    posture: dict | None = None
 
 
 @dataclasses.dataclass
@@ -387,6 +415,8 @@ class TuneResult:
     seconds: float
 
     objective_before: float = math.nan
+    posture_before: Posture | None = None  # trunk inclination over the cycles (rad)
+    posture_after: Posture | None = None
 
     @property
     def objective_history(self) -> list:
@@ -418,6 +448,10 @@ class TuneResult:
             "stop_reason": self.reason,
             "seconds": self.seconds,
             "result": self.cycle_after.result.label,
+            "posture_before": (None if self.posture_before is None
+                               else self.posture_before.as_json()),
+            "posture_after": (None if self.posture_after is None
+                              else self.posture_after.as_json()),
             # every parameter and set-point after tuning (to rebuild the model)
             "values_after": {n: float(np.asarray(getattr(o, n)))
                              for o, names in ((self.params, PARAM_NAMES),
@@ -471,8 +505,10 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
 
     Stops after `iterations` steps if given; otherwise at its own convergence test —
     the cycle converged with `max |lambda| <= target_radius` and, when the speed term is
-    on, `|speed error| <= speed_tol` — or when `max_iterations` is reached, or the step
-    size collapses. `progress(step: TuneStep)` is called after every attempt."""
+    on, `|speed error| <= speed_tol`, and when the posture term is on, the cycle's
+    exact posture inside the band (`PostureBand.contains`) — or when `max_iterations`
+    is reached, or the step size collapses. `progress(step: TuneStep)` is called after
+    every attempt."""
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
@@ -536,6 +572,8 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
         ok = c.result == CycleResult.CONVERGED and c.spectral_radius <= target_radius
         if objective.speed > 0:
             ok = ok and abs(float(a.speed_error)) <= speed_tol
+        if objective.posture > 0:  # the exact measures inside the band
+            ok = ok and objective.posture_band.contains(a.posture)
         return ok
 
     if iterations is None and done(aux, cycle0):
@@ -567,7 +605,9 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
                                          else math.nan),
                         speed=float(a_new.speed),
                         values=_float_values(names, ref, params, u_new),
-                        learning_rate=lr)
+                        learning_rate=lr,
+                        posture=(a_new.posture.as_json() if objective.posture > 0
+                                 else None))
         history.append(step)
         if progress is not None:
             progress(step)
@@ -589,12 +629,16 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
         reason = "iterations"
     values1 = _float_values(names, ref, params, best["u"])
     p1, s1 = _apply({k: jnp.asarray(v) for k, v in values1.items()}, params, setpoints)
+    post0 = cycle_posture(cycle0.z, params, setpoints, thresholds, section=section,
+                          opts=opts)
+    post1 = cycle_posture(cycle1.z, p1, s1, thresholds, section=section, opts=opts)
     return TuneResult(section=section, names=names, values_before=values0,
                       values_after=values1, cycle_before=cycle0, cycle_after=cycle1,
                       speed_before=speed0, speed_after=float(best["aux"].speed),
                       params=p1, setpoints=s1, history=history, converged=converged,
                       reason=reason, seconds=time.perf_counter() - t_start,
-                      objective_before=float(aux.total))
+                      objective_before=float(aux.total), posture_before=post0,
+                      posture_after=post1)
 
 
 def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objective=None,
@@ -608,7 +652,9 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
     # array leaves: changing them does not recompile)
     structure = dataclasses.replace(objective, stability=1.0, speed=1.0, fold=1.0,
                                     robustness=float(objective.robustness > 0),
-                                    margin=float(objective.margin > 0))
+                                    margin=float(objective.margin > 0),
+                                    posture=float(objective.posture > 0),
+                                    posture_band=PostureBand())
     names = tuple(gains)
     return _Problem(names=names,
                     ref=jnp.asarray(_ref_values(names, params, setpoints), jnp.float64),
@@ -617,7 +663,8 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
                     max_newton=max_newton, params=params, setpoints=setpoints,
                     thresholds=Thresholds() if thresholds is None else thresholds,
                     weights=jnp.asarray([getattr(objective, n) for n in WEIGHTS],
-                                        jnp.float64))
+                                        jnp.float64),
+                    band=objective.posture_band.as_array())
 
 
 __all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneAux",

@@ -1,0 +1,236 @@
+"""Posture homotopy: carry a certified lean-back gait towards an upright trunk.
+
+Start: a tuning result (`ultmodel tune --json` output, e.g.
+`docs/tuning/tune_screen_5.0_0.087.json`): its gains and cycle. Three modes, each
+written so that one mode's JSON output is the next mode's start:
+
+- `linear`: `--stages` stages; at stage j of n the posture band moves linearly from
+  the start cycle's own posture (mean, minimum) to the target band (mean 0 to 15 deg,
+  inclination over the cycle -10 to 30 deg); at each stage `tune_gains` re-tunes all
+  seven controller parameters (`stability,speed=10,margin=0.1,posture=1`, at most 400
+  steps, step size 0.05) until max |lambda| <= 0.9, speed within 2 % and the exact
+  posture inside that stage's band; it stops at the first stage that does not get
+  there.
+- `bound`: from stage `--stage` of a `linear` output, the mean band is the target's
+  and the lower bound of the inclination rises by 1 deg per stage up to -10 deg (at
+  most 300 steps per stage, step size `--learning-rate`, default 0.01); it stops at
+  the first stage that does not converge.
+- `pareto`: from stage `--stage` of a `linear` or `bound` output, for each lower bound
+  of `--bounds` (deg) in turn, `--steps` tuning steps (no early stop); the best
+  max |lambda| among the accepted steps whose speed is within 2 % and whose exact
+  posture is inside the band: the stability margin reachable at that bound.
+
+`linear` and `bound` end with the last converged stage's cycle (or the start's)
+re-verified independently:
+Newton from scratch (`find_limit_cycle`), its mean speed, posture, and 100 steps
+simulated from its apex lowered by 7.5 % (`perturbation.survival_check`).
+
+    python sweeps/upright_homotopy.py linear --start TUNE.json --out a.json
+    python sweeps/upright_homotopy.py bound --start TUNE.json --from a.json \
+        --stage 3 --out b.json
+    python sweeps/upright_homotopy.py pareto --start TUNE.json --from a.json \
+        --stage 1 --bounds=-20,-18,-16,-14,-13,-12,-11,-10 --out c.json
+
+(`TUNE.json`: e.g. `docs/tuning/tune_screen_5.0_0.087.json`.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
+OBJECTIVE = "stability,speed=10,margin=0.1,posture=1"
+
+
+def _model(start, stage_file=None, stage=None):
+    import numpy as np
+
+    from ultmodel_jax.params import Params, Setpoints, with_values
+
+    d = json.load(open(start))
+    p, s, _ = with_values(Params(), Setpoints(), **d["values_after"])
+    z = np.asarray(d["z_after"])
+    if stage_file is not None:
+        st = json.load(open(stage_file))["stages"][stage]
+        p, s, _ = with_values(p, s, **st["gains"])
+        z = np.asarray(st["z"])
+    return p, s, z
+
+
+def _stage_record(band, res):
+    return {"band": band.as_json(), "converged": res.converged, "reason": res.reason,
+            "steps": len(res.history), "rho": res.cycle_after.spectral_radius,
+            "speed": res.speed_after, "posture": res.posture_after.as_json(),
+            "gains": res.values_after, "z": res.cycle_after.z.tolist(),
+            "seconds": res.seconds}
+
+
+def _verify(p, s, z):
+    from ultmodel_jax.cycles import find_limit_cycle
+    from ultmodel_jax.perturbation import survival_check
+    from ultmodel_jax.posture import PostureBand
+    from ultmodel_jax.tuning import cycle_speed
+
+    c = find_limit_cycle(p, s, z0=z)
+    return {"gains": {g: float(getattr(p, g)) for g in GAINS}, "z": c.z.tolist(),
+            "residual": c.residual, "rho": c.spectral_radius,
+            "multipliers": [[m.real, m.imag] for m in c.multipliers],
+            "speed": cycle_speed(c.z, p, s), "posture": c.posture.as_json(),
+            "check": survival_check(c.z, p, s, fraction=0.075, n_steps=100),
+            "in_band": PostureBand().contains(c.posture)}
+
+
+def _progress(t0, every):
+    def prog(h):
+        if h.iteration % every == 0 or not h.accepted:
+            print(f"  {time.time() - t0:6.0f}s {h.iteration:4d} {h.reason[:30]:30s} "
+                  f"obj {h.objective:8.4f} rho {h.spectral_radius:.4f} v {h.speed:.3f}",
+                  flush=True)
+    return prog
+
+
+def linear(args):
+    from ultmodel_jax.cycles import find_limit_cycle
+    from ultmodel_jax.posture import PostureBand
+    from ultmodel_jax.tuning import Objective, tune_gains
+
+    p, s, z = _model(args.start)
+    c0 = find_limit_cycle(p, s, z0=z)
+    po0 = c0.posture
+    print("start", c0.spectral_radius, po0.degrees(), flush=True)
+    target = PostureBand()
+    t0 = time.time()
+    log = {"start": {"gains": {g: float(getattr(p, g)) for g in GAINS}, "z": c0.z.tolist(),
+                     "rho": c0.spectral_radius, "posture": po0.as_json()}, "stages": []}
+    n = args.stages
+    for j in range(1, n + 1):
+        a = j / n
+        band = PostureBand(
+            mean_min=(1 - a) * min(float(po0.mean_theta), 0.0) + a * target.mean_min,
+            mean_max=target.mean_max,
+            theta_min=((1 - a) * min(float(po0.min_theta), target.theta_min)
+                       + a * target.theta_min),
+            theta_max=max(target.theta_max, float(po0.max_theta)))
+        ob = Objective.parse(OBJECTIVE, posture_band=band)
+        res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=400,
+                         progress=_progress(t0, 10))
+        print(f"stage {j}/{n}: {res.reason}, {len(res.history)} steps, rho "
+              f"{res.cycle_after.spectral_radius:.4f}, v {res.speed_after:.3f}, posture "
+              f"{res.posture_after.degrees()}", flush=True)
+        log["stages"].append(_stage_record(band, res))
+        json.dump(log, open(args.out, "w"), indent=1)
+        if not res.converged:
+            print("stage did not converge; stopping", flush=True)
+            break
+        p, s, z = res.params, res.setpoints, res.cycle_after.z
+    return log, p, s, z
+
+
+def bound(args):
+    import numpy as np
+
+    from ultmodel_jax.cycles import find_limit_cycle
+    from ultmodel_jax.posture import PostureBand
+    from ultmodel_jax.tuning import Objective, tune_gains
+
+    p, s, z = _model(args.start, args.from_, args.stage)
+    c0 = find_limit_cycle(p, s, z0=z)
+    print("start", c0.spectral_radius, c0.posture.degrees(), flush=True)
+    t0 = time.time()
+    log = {"from_stage": args.stage, "lr": args.learning_rate, "stages": []}
+    lo0 = math.degrees(float(c0.posture.min_theta))
+    bounds = list(np.arange(math.floor(lo0) + 1, -10.0 + 1e-9, 1.0))
+    if not bounds or bounds[-1] != -10.0:
+        bounds.append(-10.0)
+    target = PostureBand()
+    for b in bounds:
+        band = PostureBand(mean_min=0.0, mean_max=target.mean_max,
+                           theta_min=math.radians(b), theta_max=target.theta_max)
+        ob = Objective.parse(OBJECTIVE, posture_band=band)
+        res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=300,
+                         learning_rate=args.learning_rate, progress=_progress(t0, 20))
+        print(f"bound min>={b:.1f}: {res.reason}, {len(res.history)} steps, rho "
+              f"{res.cycle_after.spectral_radius:.4f}, v {res.speed_after:.3f}, posture "
+              f"{res.posture_after.degrees()}", flush=True)
+        rec = _stage_record(band, res)
+        rec["best_rho"] = min([h.spectral_radius for h in res.history if h.accepted]
+                              or [math.nan])
+        log["stages"].append(rec)
+        json.dump(log, open(args.out, "w"), indent=1)
+        if not res.converged:
+            print("stage did not converge; stopping", flush=True)
+            break
+        p, s, z = res.params, res.setpoints, res.cycle_after.z
+    return log, p, s, z
+
+
+def pareto(args):
+    from ultmodel_jax.posture import PostureBand
+    from ultmodel_jax.tuning import Objective, tune_gains
+
+    p, s, z = _model(args.start, args.from_, args.stage)
+    xd = float(s.xd_c_des)
+    n = args.steps
+    out = {"lr": args.learning_rate, "steps": n, "points": []}
+    t0 = time.time()
+    for b in [float(v) for v in args.bounds.split(",")]:
+        band = PostureBand(mean_min=0.0, mean_max=math.radians(15),
+                           theta_min=math.radians(b), theta_max=math.radians(30))
+        ob = Objective.parse(OBJECTIVE, posture_band=band)
+        res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, iterations=n,
+                         learning_rate=args.learning_rate, target_radius=0.0)
+        ok = [(h.spectral_radius, i) for i, h in enumerate(res.history)
+              if h.accepted and abs(h.speed / xd - 1) <= 0.02
+              and band.mean_min <= h.posture["mean_theta"] <= band.mean_max
+              and h.posture["min_theta"] >= band.theta_min
+              and h.posture["max_theta"] <= band.theta_max]
+        best = min(ok) if ok else (math.nan, -1)
+        out["points"].append({
+            "theta_min_bound_deg": b, "best_rho": best[0], "n_feasible": len(ok),
+            "best_step": best[1], "final_rho": res.cycle_after.spectral_radius,
+            "best_values": res.history[best[1]].values if ok else None,
+            "best_posture": res.history[best[1]].posture if ok else None,
+            "best_speed": res.history[best[1]].speed if ok else None})
+        print(f"{time.time() - t0:6.0f}s bound {b:6.1f} deg: best feasible rho "
+              f"{best[0]:.4f} ({len(ok)} feasible of {n}), final "
+              f"{res.cycle_after.spectral_radius:.4f}", flush=True)
+        json.dump(out, open(args.out, "w"), indent=1)
+        p, s, z = res.params, res.setpoints, res.cycle_after.z
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("mode", choices=("linear", "bound", "pareto"))
+    ap.add_argument("--start", required=True, help="an `ultmodel tune --json` output")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--from", dest="from_", default=None,
+                    help="bound, pareto: the output of an earlier mode")
+    ap.add_argument("--stage", type=int, default=-1, help="its stage to start from")
+    ap.add_argument("--stages", type=int, default=6, help="linear: number of stages")
+    ap.add_argument("--learning-rate", type=float, default=0.01)
+    ap.add_argument("--steps", type=int, default=100, help="pareto: steps per bound")
+    ap.add_argument("--bounds", default="-20,-18,-16,-14,-13,-12,-11,-10",
+                    help="pareto: lower bounds of the inclination, deg")
+    args = ap.parse_args()
+    if args.mode in ("bound", "pareto") and args.from_ is None:
+        ap.error(f"{args.mode} needs --from")
+    from ultmodel_jax import compile_cache
+
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
+    if args.mode == "pareto":
+        pareto(args)
+        return
+    log, p, s, z = (linear if args.mode == "linear" else bound)(args)
+    log["final"] = _verify(p, s, z)
+    json.dump(log, open(args.out, "w"), indent=1)
+    f = log["final"]
+    print(f"final (re-verified): rho {f['rho']:.4f}, speed {f['speed']:.3f}, posture "
+          f"{ {k: round(math.degrees(v), 2) for k, v in f['posture'].items()} }, -7.5 % "
+          f"start: {f['check']}, in the upright band: {f['in_band']}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
