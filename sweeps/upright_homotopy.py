@@ -16,9 +16,11 @@ written so that one mode's JSON output is the next mode's start:
   most 300 steps per stage, step size `--learning-rate`, default 0.01); it stops at
   the first stage that does not converge.
 - `pareto`: from stage `--stage` of a `linear` or `bound` output, for each lower bound
-  of `--bounds` (deg) in turn, `--steps` tuning steps (no early stop); the best
-  max |lambda| among the accepted steps whose speed is within 2 % and whose exact
-  posture is inside the band: the stability margin reachable at that bound.
+  of `--bounds` (deg) in turn, `--steps` tuning steps (no early stop) from where the
+  previous bound ended; the best max |lambda| among the accepted steps whose speed is
+  within 2 % and whose exact posture is inside the band: the stability margin reached
+  at that bound. `--over min` bounds the inclination over the cycle from below (mean
+  0 to 15 deg), `--over mean` the mean (the excursions free).
 
 `linear` and `bound` end with the last converged stage's cycle (or the start's)
 re-verified independently:
@@ -174,11 +176,16 @@ def pareto(args):
     p, s, z = _model(args.start, args.from_, args.stage)
     xd = float(s.xd_c_des)
     n = args.steps
-    out = {"lr": args.learning_rate, "steps": n, "points": []}
+    out = {"lr": args.learning_rate, "steps": n, "over": args.over, "points": []}
     t0 = time.time()
     for b in [float(v) for v in args.bounds.split(",")]:
-        band = PostureBand(mean_min=0.0, mean_max=math.radians(15),
-                           theta_min=math.radians(b), theta_max=math.radians(30))
+        if args.over == "min":
+            band = PostureBand(mean_min=0.0, mean_max=math.radians(15),
+                               theta_min=math.radians(b), theta_max=math.radians(30))
+        else:  # the mean at least b deg, the excursions free (-40 .. 60 deg)
+            band = PostureBand(mean_min=math.radians(b),
+                               mean_max=math.radians(max(15.0, b)),
+                               theta_min=math.radians(-40), theta_max=math.radians(60))
         ob = Objective.parse(OBJECTIVE, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, iterations=n,
                          learning_rate=args.learning_rate, target_radius=0.0)
@@ -189,7 +196,8 @@ def pareto(args):
               and h.posture["max_theta"] <= band.theta_max]
         best = min(ok) if ok else (math.nan, -1)
         out["points"].append({
-            "theta_min_bound_deg": b, "best_rho": best[0], "n_feasible": len(ok),
+            "bound_deg": b, "band": band.as_json(), "best_rho": best[0],
+            "n_feasible": len(ok),
             "best_step": best[1], "final_rho": res.cycle_after.spectral_radius,
             "best_values": res.history[best[1]].values if ok else None,
             "best_posture": res.history[best[1]].posture if ok else None,
@@ -213,7 +221,11 @@ def main():
     ap.add_argument("--learning-rate", type=float, default=0.01)
     ap.add_argument("--steps", type=int, default=100, help="pareto: steps per bound")
     ap.add_argument("--bounds", default="-20,-18,-16,-14,-13,-12,-11,-10",
-                    help="pareto: lower bounds of the inclination, deg")
+                    help="pareto: the lower bounds, deg")
+    ap.add_argument("--over", choices=("min", "mean"), default="min",
+                    help="pareto: bound the inclination over the cycle (mean 0 to 15 "
+                         "deg, at most 30 deg), or the mean (at least the bound; the "
+                         "inclination free in -40 .. 60 deg)")
     args = ap.parse_args()
     if args.mode in ("bound", "pareto") and args.from_ is None:
         ap.error(f"{args.mode} needs --from")

@@ -42,6 +42,10 @@ def test_newton_converges_from_guess(cycle):
     assert cycle.spectral_radius > 1.0 and not cycle.stable
     js = cycle.as_json()
     assert js["result"] == "converged" and len(js["multipliers"]) == 9
+    # a converged cycle carries its posture (tests/test_posture.py: its accuracy)
+    assert js["posture"] == cycle.posture.as_json()
+    assert cycle.posture.min_theta < cycle.posture.mean_theta < cycle.posture.max_theta
+    assert float(cycle.posture.period) == pytest.approx(cycle.period, abs=1e-12)
 
 
 def test_newton_from_simulated_state(cycle):

@@ -42,6 +42,14 @@ def test_map_equals_simulation(sim, section):
     assert int(r.result) == Result.COMPLETED
     np.testing.assert_allclose(np.asarray(r.z), np.asarray(z_next), rtol=0, atol=1e-9)
     assert float(r.period) == pytest.approx(period, abs=1e-9)
+    # the segment log (posture integrals) tiles the return: each segment starts where
+    # the one before ended, from 0 to the period, and the first starts at z
+    log = r.segments
+    t0, t1 = np.asarray(log.t0), np.asarray(log.t1)
+    np.testing.assert_array_equal(t0[1:], t1[:-1])
+    assert t0[0] == 0.0 and t1[-1] == float(r.period) and np.all(t1 >= t0)
+    x0, _ = rm.from_section(section, z, P, S)
+    np.testing.assert_array_equal(np.asarray(log.x0[0]), np.asarray(x0))
 
 
 def test_coordinates_round_trip():
