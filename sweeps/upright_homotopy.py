@@ -8,9 +8,9 @@ written so that one mode's JSON output is the next mode's start:
   the start cycle's own posture (mean, minimum) to the target band (mean 0 to 15 deg,
   inclination over the cycle -10 to 30 deg); at each stage `tune_gains` re-tunes all
   seven controller parameters (`stability,speed=10,margin=0.1,posture=1`, at most 400
-  steps, step size 0.05) until max |lambda| <= 0.9, speed within 2 % and the exact
-  posture inside that stage's band; it stops at the first stage that does not get
-  there.
+  steps, step size `--learning-rate`, default 0.05) until max |lambda| <= 0.9, speed
+  within 2 % and the exact posture inside that stage's band; it stops at the first
+  stage that does not get there.
 - `bound`: from stage `--stage` of a `linear` output, the mean band is the target's
   and the lower bound of the inclination rises by 1 deg per stage up to -10 deg (at
   most 300 steps per stage, step size `--learning-rate`, default 0.01); it stops at
@@ -32,6 +32,8 @@ simulated from its apex lowered by 7.5 % (`perturbation.survival_check`).
         --stage 3 --out b.json
     python sweeps/upright_homotopy.py pareto --start TUNE.json --from a.json \
         --stage 1 --bounds=-20,-18,-16,-14,-13,-12,-11,-10 --out c.json
+
+    python sweeps/upright_homotopy.py plot --from c.json[,d.json] --out pareto.png
 
 (`TUNE.json`: e.g. `docs/tuning/tune_screen_5.0_0.087.json`.)
 """
@@ -118,6 +120,7 @@ def linear(args):
             theta_max=max(target.theta_max, float(po0.max_theta)))
         ob = Objective.parse(OBJECTIVE, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=400,
+                         learning_rate=args.learning_rate or 0.05,
                          progress=_progress(t0, 10))
         print(f"stage {j}/{n}: {res.reason}, {len(res.history)} steps, rho "
               f"{res.cycle_after.spectral_radius:.4f}, v {res.speed_after:.3f}, posture "
@@ -142,7 +145,7 @@ def bound(args):
     c0 = find_limit_cycle(p, s, z0=z)
     print("start", c0.spectral_radius, c0.posture.degrees(), flush=True)
     t0 = time.time()
-    log = {"from_stage": args.stage, "lr": args.learning_rate, "stages": []}
+    log = {"from_stage": args.stage, "lr": args.learning_rate or 0.01, "stages": []}
     lo0 = math.degrees(float(c0.posture.min_theta))
     bounds = list(np.arange(math.floor(lo0) + 1, -10.0 + 1e-9, 1.0))
     if not bounds or bounds[-1] != -10.0:
@@ -153,7 +156,8 @@ def bound(args):
                            theta_min=math.radians(b), theta_max=target.theta_max)
         ob = Objective.parse(OBJECTIVE, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=300,
-                         learning_rate=args.learning_rate, progress=_progress(t0, 20))
+                         learning_rate=args.learning_rate or 0.01,
+                         progress=_progress(t0, 20))
         print(f"bound min>={b:.1f}: {res.reason}, {len(res.history)} steps, rho "
               f"{res.cycle_after.spectral_radius:.4f}, v {res.speed_after:.3f}, posture "
               f"{res.posture_after.degrees()}", flush=True)
@@ -176,7 +180,7 @@ def pareto(args):
     p, s, z = _model(args.start, args.from_, args.stage)
     xd = float(s.xd_c_des)
     n = args.steps
-    out = {"lr": args.learning_rate, "steps": n, "over": args.over, "points": []}
+    out = {"lr": args.learning_rate or 0.01, "steps": n, "over": args.over, "points": []}
     t0 = time.time()
     for b in [float(v) for v in args.bounds.split(",")]:
         if args.over == "min":
@@ -188,7 +192,7 @@ def pareto(args):
                                theta_min=math.radians(-40), theta_max=math.radians(60))
         ob = Objective.parse(OBJECTIVE, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, iterations=n,
-                         learning_rate=args.learning_rate, target_radius=0.0)
+                         learning_rate=args.learning_rate or 0.01, target_radius=0.0)
         ok = [(h.spectral_radius, i) for i, h in enumerate(res.history)
               if h.accepted and abs(h.speed / xd - 1) <= 0.02
               and band.mean_min <= h.posture["mean_theta"] <= band.mean_max
@@ -209,16 +213,52 @@ def pareto(args):
         p, s, z = res.params, res.setpoints, res.cycle_after.z
 
 
+def plot(args):
+    """The stability margin reached against the bound, one panel per pareto output."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = args.from_.split(",")
+    fig, axes = plt.subplots(1, len(files), figsize=(5 * len(files), 3.6), squeeze=False)
+    for ax, f in zip(axes[0], files, strict=True):
+        d = json.load(open(f))
+        over = d.get("over", "min")
+        pts = d["points"]
+        b = [p.get("bound_deg", p.get("theta_min_bound_deg")) for p in pts]
+        best = [p["best_rho"] if p["best_rho"] is not None else math.nan for p in pts]
+        ax.plot(b, best, "o-", color="k", label="best feasible max |lambda|")
+        for bb, r in zip(b, best, strict=True):
+            if not math.isfinite(r):
+                ax.plot([bb], [0.8], "x", color="tab:red")
+        ax.axhline(0.9, color="tab:green", ls="--", lw=1, label="0.9 (certified)")
+        ax.axhline(1.0, color="0.5", ls=":", lw=1, label="1 (stability limit)")
+        ax.set_xlabel("lower bound of the trunk inclination over the cycle (deg)"
+                      if over == "min" else "lower bound of the mean inclination (deg)")
+        ax.set_ylabel("max |lambda|")
+        ax.grid(alpha=0.3)
+        ax.set_title(f"{d['steps']} steps per bound, speed within 2 %"
+                     + (", mean 0 to 15 deg" if over == "min" else "") +
+                     "\n(x: no feasible step)", fontsize=9)
+        ax.legend(fontsize=8)
+    fig.suptitle(args.title, fontsize=10, y=1.06)
+    fig.savefig(args.out, dpi=110, bbox_inches="tight")
+    print(f"wrote {args.out}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("mode", choices=("linear", "bound", "pareto"))
-    ap.add_argument("--start", required=True, help="an `ultmodel tune --json` output")
+    ap.add_argument("mode", choices=("linear", "bound", "pareto", "plot"))
+    ap.add_argument("--start", default=None, help="an `ultmodel tune --json` output")
+    ap.add_argument("--title", default="", help="plot: the figure's title")
     ap.add_argument("--out", required=True)
     ap.add_argument("--from", dest="from_", default=None,
                     help="bound, pareto: the output of an earlier mode")
     ap.add_argument("--stage", type=int, default=-1, help="its stage to start from")
     ap.add_argument("--stages", type=int, default=6, help="linear: number of stages")
-    ap.add_argument("--learning-rate", type=float, default=0.01)
+    ap.add_argument("--learning-rate", type=float, default=None,
+                    help="tuning step size (default: 0.05 for linear, 0.01 otherwise)")
     ap.add_argument("--steps", type=int, default=100, help="pareto: steps per bound")
     ap.add_argument("--bounds", default="-20,-18,-16,-14,-13,-12,-11,-10",
                     help="pareto: the lower bounds, deg")
@@ -227,8 +267,13 @@ def main():
                          "deg, at most 30 deg), or the mean (at least the bound; the "
                          "inclination free in -40 .. 60 deg)")
     args = ap.parse_args()
-    if args.mode in ("bound", "pareto") and args.from_ is None:
+    if args.mode in ("bound", "pareto", "plot") and args.from_ is None:
         ap.error(f"{args.mode} needs --from")
+    if args.mode != "plot" and args.start is None:
+        ap.error(f"{args.mode} needs --start")
+    if args.mode == "plot":  # --from: pareto outputs, comma-separated
+        plot(args)
+        return
     from ultmodel_jax import compile_cache
 
     compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off

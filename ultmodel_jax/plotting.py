@@ -147,10 +147,9 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
             mean = float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)) / (t[-1] - t[0]))
             a.axhline(0.0, color="0.5", ls=":", lw=1)
             a.axhline(mean, color="tab:green", ls="--", lw=1.2)
-            a.text(0.995, 0.95, f"mean {mean:+.1f} deg, range {y.min():+.1f} .. "
-                   f"{y.max():+.1f} deg (+ = forward lean)", transform=a.transAxes,
-                   ha="right", va="top", fontsize=8, color="tab:green",
-                   bbox=dict(facecolor="white", alpha=0.85, lw=0))
+            a.set_title(f"trunk inclination: mean {mean:+.1f} deg (dashed), range "
+                        f"{y.min():+.1f} .. {y.max():+.1f} deg (+ = forward lean)",
+                        fontsize=8, loc="right", pad=3, color="tab:green")
         if k < 3:
             a.tick_params(labelbottom=False)
     a.set_xlabel("time since touchdown (s)  [shaded blue: stance]")
