@@ -7,7 +7,8 @@ written so that one mode's JSON output is the next mode's start:
 - `linear`: `--stages` stages; at stage j of n the posture band moves linearly from
   the start cycle's own posture (mean, minimum) to the target band (mean 0 to 15 deg,
   inclination over the cycle -10 to 30 deg); at each stage `tune_gains` re-tunes all
-  seven controller parameters (`stability,speed=10,margin=0.1,posture=1`, at most 400
+  seven controller parameters (`--objective`, default
+  `stability,speed=10,margin=0.1,posture=1`, at most 400
   steps, step size `--learning-rate`, default 0.05) until max |lambda| <= 0.9, speed
   within 2 % and the exact posture inside that stage's band; it stops at the first
   stage that does not get there.
@@ -118,7 +119,7 @@ def linear(args):
             theta_min=((1 - a) * min(float(po0.min_theta), target.theta_min)
                        + a * target.theta_min),
             theta_max=max(target.theta_max, float(po0.max_theta)))
-        ob = Objective.parse(OBJECTIVE, posture_band=band)
+        ob = Objective.parse(args.objective, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=400,
                          learning_rate=args.learning_rate or 0.05,
                          progress=_progress(t0, 10))
@@ -154,7 +155,7 @@ def bound(args):
     for b in bounds:
         band = PostureBand(mean_min=0.0, mean_max=target.mean_max,
                            theta_min=math.radians(b), theta_max=target.theta_max)
-        ob = Objective.parse(OBJECTIVE, posture_band=band)
+        ob = Objective.parse(args.objective, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=300,
                          learning_rate=args.learning_rate or 0.01,
                          progress=_progress(t0, 20))
@@ -190,7 +191,7 @@ def pareto(args):
             band = PostureBand(mean_min=math.radians(b),
                                mean_max=math.radians(max(15.0, b)),
                                theta_min=math.radians(-40), theta_max=math.radians(60))
-        ob = Objective.parse(OBJECTIVE, posture_band=band)
+        ob = Objective.parse(args.objective, posture_band=band)
         res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, iterations=n,
                          learning_rate=args.learning_rate or 0.01, target_radius=0.0)
         ok = [(h.spectral_radius, i) for i, h in enumerate(res.history)
@@ -252,6 +253,9 @@ def main():
     ap.add_argument("mode", choices=("linear", "bound", "pareto", "plot"))
     ap.add_argument("--start", default=None, help="an `ultmodel tune --json` output")
     ap.add_argument("--title", default="", help="plot: the figure's title")
+    ap.add_argument("--objective", default=OBJECTIVE,
+                    help=f"the tuning objective (default {OBJECTIVE}); its posture band "
+                         f"is each stage's")
     ap.add_argument("--out", required=True)
     ap.add_argument("--from", dest="from_", default=None,
                     help="bound, pareto: the output of an earlier mode")
