@@ -70,3 +70,25 @@ def test_posture_band_checks_and_parses():
     b = pst.PostureBand(0.15, 0.2, -0.11, 0.31).as_array()
     assert float(pst.violation(b, p)) == pytest.approx(0.05**2 + 0.01**2 + 0.01**2)
     assert float(pst.violation(b, p, smooth=False)) == pytest.approx(0.05**2)
+
+
+def test_tune_gait_says_when_the_posture_filter_left_no_candidate(monkeypatch):
+    # the pipeline's message when the screen's posture filter dropped every survivor
+    # (the library calls it makes are replaced: this checks the message only)
+    import types
+
+    from ultmodel_jax import cycles, pipelines, screen, tuning
+
+    fake = types.SimpleNamespace(result=types.SimpleNamespace(label="converged"),
+                                 z=np.zeros(9))
+    monkeypatch.setattr(cycles, "find_limit_cycle", lambda *a, **k: fake)
+    monkeypatch.setattr(tuning, "cycle_speed", lambda *a, **k: 1.0)
+    monkeypatch.setattr(screen, "screen_and_tune", lambda *a, **k: (
+        None, {"survivors": 4, "posture_filter": {**pst.PostureBand().as_json(),
+                                                  "slack": 0.1}}))
+    ob = tuning.Objective(posture=1.0)
+    with pytest.raises(pipelines.NoCycleError,
+                       match=r"no cycle to tune from \(4 survivors, none with a posture "
+                             r"within 0.1 rad of the posture band\)"):
+        pipelines.tune_gait(u.Params(), u.Setpoints(), gains=("c",), screen=10,
+                            z0=np.zeros(9), objective=ob)

@@ -97,9 +97,12 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
             check_steps=check_steps, perturbation=perturbation, progress=screen_progress,
             tune_progress=progress, log=log, **kw)
         if res is None:
+            why = f"{summary['survivors']} survivors"
+            if summary.get("posture_filter") is not None:
+                why += (f", none with a posture within {summary['posture_filter']['slack']}"
+                        f" rad of the posture band")
             raise NoCycleError(f"the screen of {screen} gain sets found no cycle to tune "
-                               f"from ({summary['survivors']} survivors); try a larger "
-                               f"screen or another seed")
+                               f"from ({why}); try a larger screen or another seed")
     else:
         res = tune_gains(params, setpoints, thresholds, z0=z0, gains=gains,
                          objective=objective, section=section, progress=progress, **kw)
