@@ -111,3 +111,28 @@ def test_an_executable_from_jaxs_cache_is_not_stored(tmp_path, restore_cache):
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def test_equinox_checks_are_nan_so_derivative_programs_can_be_cached():
+    # importing the package sets EQX_ON_ERROR=nan (unless the user set it): equinox's
+    # runtime checks in the derivative of diffrax's event root finder are then no host
+    # callbacks, which JAX's persistent cache cannot store
+    import subprocess
+    import sys
+
+    import equinox._config
+
+    from ultmodel_jax.return_maps import apex_map
+    from ultmodel_jax.starts import STABLE_GUESS
+
+    code = "import ultmodel_jax, equinox._config as c; print(c.EQX_ON_ERROR)"
+    env = {k: v for k, v in os.environ.items() if k != "EQX_ON_ERROR"}
+    run = lambda e: subprocess.run([sys.executable, "-c", code], env=e,  # noqa: E731
+                                   capture_output=True, text=True, check=True).stdout
+    assert run(env).split() == ["nan"]
+    assert run({**env, "EQX_ON_ERROR": "raise"}).split() == ["raise"]
+    assert equinox._config.EQX_ON_ERROR == "nan"  # this test process too
+    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
+    hlo = jax.jit(jax.jacfwd(lambda z: apex_map(z, p, s).z)).lower(
+        jnp.asarray(STABLE_GUESS)).as_text()
+    assert "callback" not in hlo.lower()

@@ -4,7 +4,20 @@ Importing the package enables float64 in JAX (`jax_enable_x64`): the model is
 integrated at the paper's tolerances (rtol 1e-9, atol 1e-10), which float32 cannot hold.
 """
 
-import jax as _jax
+import os as _os
+
+# Equinox's runtime checks (inside diffrax's event root finder and lineax's solves)
+# are Python host callbacks under its default `EQX_ON_ERROR=raise`, and JAX's
+# persistent compilation cache stores no program that holds one: Newton, the
+# Jacobians and the tuning objective then compiled anew in every process. With
+# `nan` a failed check returns NaN instead, which this package already turns into a
+# result code (a lost cycle, a failed map), and those programs are cached like the
+# others. Equinox reads the variable when it is first imported: a value set by the
+# user is kept, and if equinox was imported before this package the checks stay
+# callbacks (results unchanged, only not cached). docs/developer.md.
+_os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
