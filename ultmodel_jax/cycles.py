@@ -101,11 +101,11 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
 
 # The library's own Newton calls (`find_limit_cycle`, `find_cycles`, continuation) run
 # one jitted program per static configuration (section, solver options, tolerance,
-# step limit), counted in `TRACES` (tests: new values never retrace). Their
-# executables are not kept whole on disk as the engine's are: forward-mode
-# differentiation of diffrax's event root finder puts two Python callbacks (equinox's
-# runtime checks) into the program, and `serialize_executable` cannot pickle those;
-# JAX's persistent cache still skips their XLA compile on a warm start.
+# step limit), counted in `TRACES` (tests: new values never retrace). JAX's
+# persistent cache stores them across processes because the package runs equinox's
+# checks as NaNs (`EQX_ON_ERROR=nan`, set on import): with equinox's default, the
+# derivative of diffrax's event root finder holds two Python callbacks, and no cache
+# stores a program with callbacks (docs/developer.md).
 TRACES = {"newton": 0, "multi_newton": 0}  # how often each program was traced
 _JITTED = {}  # (name, static configuration) -> jitted function
 _LOCK = threading.Lock()
