@@ -100,7 +100,6 @@ def _progress(t0, every):
 def linear(args):
     from ultmodel_jax.cycles import find_limit_cycle
     from ultmodel_jax.posture import PostureBand
-    from ultmodel_jax.tuning import Objective, tune_gains
 
     p, s, z = _model(args.start)
     c0 = find_limit_cycle(p, s, z0=z)
@@ -111,6 +110,7 @@ def linear(args):
     log = {"start": {"gains": {g: float(getattr(p, g)) for g in GAINS}, "z": c0.z.tolist(),
                      "rho": c0.spectral_radius, "posture": po0.as_json()}, "stages": []}
     n = args.stages
+    bands = []
     for j in range(1, n + 1):
         a = j / n
         band = PostureBand(
@@ -119,14 +119,32 @@ def linear(args):
             theta_min=((1 - a) * min(float(po0.min_theta), target.theta_min)
                        + a * target.theta_min),
             theta_max=max(target.theta_max, float(po0.max_theta)))
+        bands.append((f"stage {j}/{n}", band))
+    return _staged(args, log, bands, p, s, z, max_iterations=400,
+                   learning_rate=args.learning_rate or 0.05, every=10, t0=t0,
+                   best_rho=False)
+
+
+def _staged(args, log, bands, p, s, z, *, max_iterations, learning_rate, every, t0,
+            best_rho):
+    """Tune through `bands` (`(label, PostureBand)`) in turn, each from the cycle the
+    one before converged to; stop at the first that does not converge. Returns `(log,
+    params, setpoints, z)` of the last converged stage (or the start)."""
+    from ultmodel_jax.tuning import Objective, tune_gains
+
+    for label, band in bands:
         ob = Objective.parse(args.objective, posture_band=band)
-        res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=400,
-                         learning_rate=args.learning_rate or 0.05,
-                         progress=_progress(t0, 10))
-        print(f"stage {j}/{n}: {res.reason}, {len(res.history)} steps, rho "
+        res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob,
+                         max_iterations=max_iterations, learning_rate=learning_rate,
+                         progress=_progress(t0, every))
+        print(f"{label}: {res.reason}, {len(res.history)} steps, rho "
               f"{res.cycle_after.spectral_radius:.4f}, v {res.speed_after:.3f}, posture "
               f"{res.posture_after.degrees()}", flush=True)
-        log["stages"].append(_stage_record(band, res))
+        rec = _stage_record(band, res)
+        if best_rho:
+            rec["best_rho"] = min([h.spectral_radius for h in res.history if h.accepted]
+                                  or [math.nan])
+        log["stages"].append(rec)
         json.dump(log, open(args.out, "w"), indent=1)
         if not res.converged:
             print("stage did not converge; stopping", flush=True)
@@ -140,7 +158,6 @@ def bound(args):
 
     from ultmodel_jax.cycles import find_limit_cycle
     from ultmodel_jax.posture import PostureBand
-    from ultmodel_jax.tuning import Objective, tune_gains
 
     p, s, z = _model(args.start, args.from_, args.stage)
     c0 = find_limit_cycle(p, s, z0=z)
@@ -152,26 +169,13 @@ def bound(args):
     if not bounds or bounds[-1] != -10.0:
         bounds.append(-10.0)
     target = PostureBand()
-    for b in bounds:
-        band = PostureBand(mean_min=0.0, mean_max=target.mean_max,
-                           theta_min=math.radians(b), theta_max=target.theta_max)
-        ob = Objective.parse(args.objective, posture_band=band)
-        res = tune_gains(p, s, z0=z, gains=GAINS, objective=ob, max_iterations=300,
-                         learning_rate=args.learning_rate or 0.01,
-                         progress=_progress(t0, 20))
-        print(f"bound min>={b:.1f}: {res.reason}, {len(res.history)} steps, rho "
-              f"{res.cycle_after.spectral_radius:.4f}, v {res.speed_after:.3f}, posture "
-              f"{res.posture_after.degrees()}", flush=True)
-        rec = _stage_record(band, res)
-        rec["best_rho"] = min([h.spectral_radius for h in res.history if h.accepted]
-                              or [math.nan])
-        log["stages"].append(rec)
-        json.dump(log, open(args.out, "w"), indent=1)
-        if not res.converged:
-            print("stage did not converge; stopping", flush=True)
-            break
-        p, s, z = res.params, res.setpoints, res.cycle_after.z
-    return log, p, s, z
+    bands = [(f"bound min>={b:.1f}",
+              PostureBand(mean_min=0.0, mean_max=target.mean_max,
+                          theta_min=math.radians(b), theta_max=target.theta_max))
+             for b in bounds]
+    return _staged(args, log, bands, p, s, z, max_iterations=300,
+                   learning_rate=args.learning_rate or 0.01, every=20, t0=t0,
+                   best_rho=True)
 
 
 def pareto(args):
