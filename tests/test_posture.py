@@ -92,3 +92,15 @@ def test_tune_gait_says_when_the_posture_filter_left_no_candidate(monkeypatch):
                              r"within 0.1 rad of the posture band\)"):
         pipelines.tune_gait(u.Params(), u.Setpoints(), gains=("c",), screen=10,
                             z0=np.zeros(9), objective=ob)
+
+
+def test_new_values_do_not_retrace_the_posture_program():
+    from ultmodel_jax import cycles
+
+    p, s = u.Params(**STABLE_PARAMS), u.Setpoints(*STABLE_SETPOINT)
+    pst.cycle_posture(STABLE_GUESS, p, s)
+    n = cycles.TRACES["posture"]
+    po = pst.cycle_posture(np.asarray(STABLE_GUESS) * 1.0001,
+                           u.Params(c=3810.0, d_vpp=0.1), u.Setpoints(2.51, 0.05))
+    assert n >= 1 and cycles.TRACES["posture"] == n
+    assert np.isfinite(float(po.mean_theta))

@@ -453,12 +453,13 @@ def _cli_names(msg: str) -> str:
     return msg
 
 
-def _objective(args, Objective):
+def _objective(args):
     """The tuning objective of `--objective`, `--posture`, `--posture-range`: a band
     given turns the posture term on (weight 1 unless `--objective` weighs it)."""
     import dataclasses
 
     from .posture import PostureBand
+    from .tuning import Objective
 
     ob = Objective.parse(args.objective, perturbation=args.perturbation)
     if args.posture is None and args.posture_range is None:
@@ -472,7 +473,6 @@ def _objective(args, Objective):
 
 def cmd_tune(args):
     from .pipelines import NoCycleError, tune_gait
-    from .tuning import Objective
 
     p, s, t = _model(args)
     gains = tuple(g.strip() for g in args.gains.split(",") if g.strip())
@@ -484,7 +484,7 @@ def cmd_tune(args):
                   f"speed {st.speed:6.3f}", flush=True)
 
     try:
-        objective = _objective(args, Objective)
+        objective = _objective(args)
         z0 = _z0(args) if args.z0 is not None else None
         if args.screen > 0 and not args.json:
             print(f"screening {args.screen} gain sets (4 upright starts each, 100 "

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 
 import diffrax
 import equinox as eqx
@@ -37,6 +36,7 @@ import jax.numpy as jnp
 
 from . import controller as ctl
 from . import events as ev
+from .cycles import _program
 from .dynamics import IX
 from .params import Params, Setpoints
 from .results import Result
@@ -47,6 +47,9 @@ from .solver import SolverOptions, with_defaults
 N_NODES = 65
 #: sharpness of the smooth extremes, 1/rad
 SHARPNESS = 200.0
+#: rad: a band violation of this size costs 1 in the tuning objective's posture term
+#: and the screen's ranking (`violation(...) / POSTURE_SCALE**2`)
+POSTURE_SCALE = 0.05
 _TH, _THD = IX["theta"], IX["thetad"]
 
 
@@ -138,39 +141,27 @@ def map_posture(r: MapResult, params: Params, setpoints: Setpoints,
     return Posture(*out, period=period)
 
 
-TRACES = {"posture": 0}
-_JITTED = {}
-_LOCK = threading.Lock()
-
-
-def _posture_fn(section, opts, n_nodes, sharpness):
-    key = (section, opts, n_nodes, sharpness)
-    with _LOCK:
-        fn = _JITTED.get(key)
-        if fn is None:
-            def fn_(z, p, s, t):
-                TRACES["posture"] += 1
-                r = return_map(section)(z, p, s, t, opts)
-                return map_posture(r, p, s, opts, n_nodes, sharpness)
-
-            fn = _JITTED[key] = jax.jit(fn_)
-    return fn
-
-
 def cycle_posture(z, params: Params | None = None, setpoints: Setpoints | None = None,
                   thresholds=None, *, section: str = "apex",
                   opts: SolverOptions | None = None, n_nodes: int = N_NODES,
                   sharpness: float = SHARPNESS) -> Posture:
     """The posture over one return of the `section` map from `z` (at a limit cycle:
     over its period). One compiled program per (section, options, n_nodes,
-    sharpness): new values of `z` or the parameters do not recompile."""
+    sharpness), through `cycles._program` (counted in `cycles.TRACES["posture"]`): new
+    values of `z` or the parameters do not recompile."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if not (isinstance(n_nodes, int) and n_nodes >= 3):
         raise ValueError(f"n_nodes must be an int >= 3, got {n_nodes!r}")
     if not (sharpness > 0 and math.isfinite(sharpness)):
         raise ValueError(f"sharpness must be a finite number > 0, got {sharpness!r}")
-    return _posture_fn(section, opts, int(n_nodes), float(sharpness))(
-        jnp.asarray(z, jnp.float64), params, setpoints, thresholds)
+    static = (section, opts, int(n_nodes), float(sharpness))
+
+    def fn(zz, p, s, t):
+        return map_posture(return_map(section)(zz, p, s, t, opts), p, s, opts,
+                           *static[2:])
+
+    return _program("posture", static, fn,
+                    (jnp.asarray(z, jnp.float64), params, setpoints, thresholds))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,10 +213,8 @@ class PostureBand:
                             self.theta_max], jnp.float64)
 
     def contains(self, p: Posture) -> bool:
-        """The exact measures inside the band."""
-        return bool(self.mean_min <= float(p.mean_theta) <= self.mean_max
-                    and self.theta_min <= float(p.min_theta)
-                    and float(p.max_theta) <= self.theta_max)
+        """The exact measures inside the band (no violation; NaN measures are not)."""
+        return float(violation(self.as_array(), p, smooth=False)) == 0.0
 
     def as_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -243,5 +232,5 @@ def violation(bounds, p: Posture, smooth: bool = True):
             + r(b[2] - lo) ** 2 + r(hi - b[3]) ** 2)
 
 
-__all__ = ["N_NODES", "SHARPNESS", "Posture", "PostureBand", "cycle_posture",
-           "map_posture", "violation"]
+__all__ = ["N_NODES", "POSTURE_SCALE", "SHARPNESS", "Posture", "PostureBand",
+           "cycle_posture", "map_posture", "violation"]

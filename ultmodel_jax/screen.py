@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cycles import CycleResult, LimitCycle, find_limit_cycle
+from .cycles import CycleResult, LimitCycle, _with_posture, find_limit_cycle
 from .engine import Cells
 from .params import (
     PARAM_NAMES,
@@ -44,7 +44,7 @@ from .params import (
     validate,
     with_values,
 )
-from .posture import PostureBand, cycle_posture, violation
+from .posture import POSTURE_SCALE, PostureBand, cycle_posture, violation
 from .results import Result
 from .return_maps import to_section
 from .simulation import default_phi_d
@@ -352,8 +352,6 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
     def rank(c):
         r = max(c.cycle.spectral_radius, target_radius) + abs(c.speed / xd - 1)
         if band is not None and c.cycle.posture is not None:
-            from .tuning import POSTURE_SCALE
-
             r += float(violation(band.as_array(), c.cycle.posture,
                                  smooth=False)) / POSTURE_SCALE**2
         return r
@@ -400,9 +398,10 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
         res = dataclasses.replace(
             res, values_before={n: float(getattr(params if n in PARAM_NAMES
                                                  else setpoints, n)) for n in gains},
-            cycle_before=before[0], speed_before=float(before[1]),
-            objective_before=math.nan,
-            posture_before=cycle_posture(before[0].z, params, setpoints, thresholds))
+            cycle_before=(before[0] if before[0].posture is not None else
+                          _with_posture(before[0], params, setpoints, thresholds, None,
+                                        True)),
+            speed_before=float(before[1]), objective_before=math.nan)
     return res, summary
 
 

@@ -72,7 +72,14 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from .cycles import STRUCTURAL_ZEROS, CycleResult, LimitCycle, _to_cycle, fixed_point_record
+from .cycles import (
+    STRUCTURAL_ZEROS,
+    CycleResult,
+    LimitCycle,
+    _to_cycle,
+    _with_posture,
+    fixed_point_record,
+)
 from .dynamics import IX
 from .events import foot_lift_acceleration
 from .params import (
@@ -85,7 +92,7 @@ from .params import (
     with_values,
 )
 from .perturbation import perturb_apex, perturbed_start, perturbed_survival, survival_check
-from .posture import Posture, PostureBand, cycle_posture, map_posture
+from .posture import POSTURE_SCALE, Posture, PostureBand, map_posture
 from .posture import violation as band_violation
 from .results import Result
 from .return_maps import SECTIONS, from_section, return_map
@@ -103,8 +110,6 @@ ZERO_START = {"b_leg": 1.0, "c": 1.0, "b": 1.0, "K": 0.01, "d_vpp": 0.01}
 
 
 WEIGHTS = ("stability", "speed", "robustness", "margin", "fold", "posture")
-#: rad: a posture violation of this size costs 1 (the term is (violation / scale)^2)
-POSTURE_SCALE = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,8 +420,16 @@ class TuneResult:
     seconds: float
 
     objective_before: float = math.nan
-    posture_before: Posture | None = None  # trunk inclination over the cycles (rad)
-    posture_after: Posture | None = None
+
+    @property
+    def posture_before(self) -> Posture | None:
+        """Trunk inclination over the cycle before (`cycle_before.posture`, rad)."""
+        return self.cycle_before.posture
+
+    @property
+    def posture_after(self) -> Posture | None:
+        """Trunk inclination over the cycle after (`cycle_after.posture`, rad)."""
+        return self.cycle_after.posture
 
     @property
     def objective_history(self) -> list:
@@ -629,16 +642,15 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
         reason = "iterations"
     values1 = _float_values(names, ref, params, best["u"])
     p1, s1 = _apply({k: jnp.asarray(v) for k, v in values1.items()}, params, setpoints)
-    post0 = cycle_posture(cycle0.z, params, setpoints, thresholds, section=section,
-                          opts=opts)
-    post1 = cycle_posture(cycle1.z, p1, s1, thresholds, section=section, opts=opts)
+    # both cycles carry their posture (`TuneResult.posture_before/after`)
+    cycle0 = _with_posture(cycle0, params, setpoints, thresholds, opts, True)
+    cycle1 = _with_posture(cycle1, p1, s1, thresholds, opts, True)
     return TuneResult(section=section, names=names, values_before=values0,
                       values_after=values1, cycle_before=cycle0, cycle_after=cycle1,
                       speed_before=speed0, speed_after=float(best["aux"].speed),
                       params=p1, setpoints=s1, history=history, converged=converged,
                       reason=reason, seconds=time.perf_counter() - t_start,
-                      objective_before=float(aux.total), posture_before=post0,
-                      posture_after=post1)
+                      objective_before=float(aux.total))
 
 
 def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objective=None,
