@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -93,9 +94,18 @@ def _common(p: argparse.ArgumentParser):
                    help="desired forward speed xd_c_des (m/s), default 5.0")
     p.add_argument("--l0-des", type=float, default=None,
                    help="swing leg retraction l0_des (m), default 0.087")
+    _preset_opt(p)
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="set any parameter (repeatable): " + ", ".join(ALL_NAMES))
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _preset_opt(p: argparse.ArgumentParser):
+    from .presets import PRESETS
+
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="controller gains of a named preset (before --set): "
+                        + ", ".join(PRESETS) + " (docs/presets.md)")
 
 
 def _start_opts(p: argparse.ArgumentParser, default_steps: int):
@@ -114,6 +124,13 @@ def _start_opts(p: argparse.ArgumentParser, default_steps: int):
 
 def _model(args):
     values = {}
+    if getattr(args, "preset", None) is not None:
+        from .presets import get
+
+        try:
+            values.update(get(args.preset).gains)
+        except ValueError as e:
+            raise CLIError(f"--preset: {e}") from None
     for item in args.set:
         if "=" not in item:
             raise CLIError(f"--set expects NAME=VALUE, got {item!r}")
@@ -297,7 +314,8 @@ def cmd_sweep(args):
             raise CLIError(f"--axis expects NAME=SPEC, got {item!r}")
         name, spec = item.split("=", 1)
         axes.append((name.strip(), spec))
-    p, s, t = _model(argparse.Namespace(set=args.set, xd_des=None, l0_des=None))
+    p, s, t = _model(argparse.Namespace(set=args.set, xd_des=None, l0_des=None,
+                                        preset=args.preset))
     state = None
     if args.state is not None:
         state, _ = _state(args, p, s)
@@ -471,6 +489,52 @@ def _objective(args):
     return dataclasses.replace(ob, posture=ob.posture or 1.0, posture_band=band)
 
 
+def cmd_atlas(args):
+    from .atlas import STATUS, AtlasSpec, atlas
+    from .posture import PostureBand
+    from .sweep import parse_axis
+
+    check_out(args.out)
+    if os.path.exists(args.out) and not args.force:
+        raise CLIError(f"--out {args.out} exists; pass --force to overwrite it")
+    p, _, t = _model(argparse.Namespace(set=args.set, xd_des=None, l0_des=None,
+                                        preset=args.preset))
+    try:
+        xd = parse_axis("xd_c_des", args.xd_des)
+        l0 = parse_axis("l0_des", args.l0_des)
+        band = None
+        if args.posture is not None or args.posture_range is not None:
+            band = PostureBand.parse(args.posture, args.posture_range)
+        spec = AtlasSpec(xd_c_des=xd, l0_des=l0, params=p, thresholds=t,
+                         gains=tuple(g.strip() for g in args.gains.split(",")
+                                     if g.strip()),
+                         seeds=tuple(args.seed), posture=band, max_tune=args.max_tune,
+                         max_starts=args.max_starts)
+        t0 = time.perf_counter()
+        log = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
+        ds = atlas(spec, args.out, progress=not (args.no_progress or args.json), log=log,
+                   force=args.force)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    seconds = time.perf_counter() - t0
+    status = ds["status"].values
+    counts = {STATUS[c]: int((status == c).sum()) for c in sorted(STATUS)}
+    cert = int(ds["certified"].values.sum())
+    n = status.size
+    pos = int((ds["l0_des"].values > 0).sum()) * ds.sizes["xd_c_des"]
+    cert_pos = int(ds["certified"].values[:, ds["l0_des"].values > 0].sum())
+    summary = {"out": args.out, "cells": n, "certified": cert,
+               "certified_l0_des_positive": cert_pos, "cells_l0_des_positive": pos,
+               "status": counts, "seconds": round(seconds, 1)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"wrote {args.out}: {cert} of {n} cells certified ("
+              + ", ".join(f"{k} {v}" for k, v in counts.items() if v) + f"); "
+              f"{seconds:.0f} s")
+    return 0
+
+
 def cmd_tune(args):
     from .pipelines import NoCycleError, tune_gait
 
@@ -625,6 +689,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--axis", action="append", default=[], metavar="NAME=SPEC",
                     help="another axis (repeatable): any parameter, set-point, "
                          "threshold, a start offset d_<state> (e.g. d_y_c), or phi_d0")
+    _preset_opt(sw)
     sw.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="fixed parameter values (repeatable)")
     _start_opts(sw, 100)
@@ -654,6 +719,40 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--num-processes", type=int, default=None)
     sw.add_argument("--process-id", type=int, default=None)
     sw.set_defaults(func=cmd_sweep)
+
+    at = sub.add_parser("atlas", help="a certified stable gait, with its gains, for every "
+                                      "set-point of a grid (continuation from presets)")
+    at.add_argument("--xd-des", default="2:7:26",
+                    help="xd_c_des axis START:STOP:NUM or v1,v2,... (m/s), default 2:7:26")
+    at.add_argument("--l0-des", default="0:0.2:21", help="l0_des axis (m), default "
+                                                         "0:0.2:21")
+    at.add_argument("--gains", default="c,b,K,phi0,d_vpp,delta,b_leg",
+                    help="controller gains to tune (default all seven)")
+    _preset_opt(at)
+    at.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="body parameters or fall thresholds (repeatable); gains not "
+                         "tuned keep the start's values")
+    at.add_argument("--seed", action="append", default=[], metavar="PRESET",
+                    help="start from this preset's certified gait (repeatable; default: "
+                         "every preset certified inside the grid)")
+    at.add_argument("--posture", default=None, metavar="MIN:MAX",
+                    help="also certify the mean trunk inclination in [MIN, MAX] rad "
+                         "(and tune for it); default: posture reported, not required")
+    at.add_argument("--posture-range", default=None, metavar="MIN:MAX",
+                    help="with --posture: the inclination over the whole cycle (rad, "
+                         "default -0.1745:0.5236)")
+    at.add_argument("--max-tune", type=int, default=60,
+                    help="gradient steps per tuning run (default 60)")
+    at.add_argument("--max-starts", type=int, default=2,
+                    help="certified neighbours tried per cell (default 2)")
+    at.add_argument("--out", default="atlas.nc",
+                    help="output netCDF (default atlas.nc); progress in OUT.parts, the "
+                         "same command resumes")
+    at.add_argument("--force", action="store_true",
+                    help="overwrite --out, or restart over another atlas's OUT.parts")
+    at.add_argument("--no-progress", action="store_true")
+    at.add_argument("--json", action="store_true", help="print a JSON summary")
+    at.set_defaults(func=cmd_atlas)
 
     fp = sub.add_parser("fixed-point", help="a limit cycle by Newton with the exact "
                                             "Jacobian, its multipliers and stability")
@@ -779,10 +878,11 @@ def _interrupted(args, e, argv):
     are still compiling cannot be stopped, so the process does not wait for them)."""
     import shlex
 
+    from .atlas import AtlasInterrupted
     from .sweep import SweepInterrupted
 
     msg = f"ultmodel {args.cmd}: interrupted"
-    if isinstance(e, SweepInterrupted) and e.parts:
+    if isinstance(e, (SweepInterrupted, AtlasInterrupted)) and e.parts:
         cmd = " ".join(shlex.quote(a) for a in ["ultmodel", *argv])
         msg += (f"; {e.saved} of {e.total} cells are saved in {e.parts}. The same "
                 f"command resumes:\n  {cmd}")

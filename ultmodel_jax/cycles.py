@@ -106,7 +106,8 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
 # checks as NaNs (`EQX_ON_ERROR=nan`, set on import): with equinox's default, the
 # derivative of diffrax's event root finder holds two Python callbacks, and no cache
 # stores a program with callbacks (docs/developer.md).
-TRACES = {"newton": 0, "multi_newton": 0, "posture": 0}  # how often each was traced
+#: how often each program was traced
+TRACES = {"newton": 0, "multi_newton": 0, "posture": 0, "effort": 0}
 _JITTED = {}  # (name, static configuration) -> jitted function
 _LOCK = threading.Lock()
 

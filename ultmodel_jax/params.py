@@ -42,6 +42,14 @@ class Params(eqx.Module):
     delta: jax.Array = eqx.field(converter=_f64, default=0.0)  # rad, VPP offset angle
     b_leg: jax.Array = eqx.field(converter=_f64, default=0.0)  # N s/m, swing leg damper
 
+    @classmethod
+    def preset(cls, name: str) -> Params:
+        """Table I's body with the named gain preset's gains (`ultmodel_jax.presets`:
+        `paper` and the certified tuned sets, each with its certified set-point)."""
+        from .presets import get
+
+        return get(name).params(cls())
+
 
 class Setpoints(eqx.Module):
     """Controller set-points swept by the paper: desired speed and leg retraction."""

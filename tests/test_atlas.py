@@ -1,0 +1,183 @@
+"""The stable-gait atlas: seeds and waves, certification checked against the
+independent SciPy model, a cell alone equals the cell in a larger atlas, resume gives
+the same file, clear errors; the effort measures against the energy balance."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from reference_model import RefParams, simulate_ref
+
+from ultmodel_jax import atlas as A
+from ultmodel_jax.dynamics import energy
+from ultmodel_jax.effort import _segment, cycle_effort
+from ultmodel_jax.params import Setpoints
+from ultmodel_jax.presets import get
+from ultmodel_jax.return_maps import apex_map
+from ultmodel_jax.solver import SolverOptions
+
+SEED = "tuned_5.0_0.087"
+# two cells that Newton reaches from the seed without tuning (no tuning program to
+# compile in the suite): the seed's cell (5.0, 0.087) and its neighbour 4.8
+SPEC = dict(xd_c_des=(4.8, 5.0), l0_des=(0.087,), seeds=(SEED,))
+
+
+def test_waves_count_grid_steps_from_the_seeds():
+    seeds = {(0, 0): ["a"], (2, 3): ["b"], (0, 5): ["c"]}
+    d = A.waves((4, 6), seeds)
+    i, j = np.indices((4, 6))
+    manhattan = np.min([np.abs(i - a) + np.abs(j - b) for a, b in seeds], axis=0)
+    assert (d == manhattan).all()
+
+
+def test_seed_cells_are_the_nearest_cells_inside_the_grid():
+    spec = A.AtlasSpec(xd_c_des=(4.0, 4.5, 5.0), l0_des=(0.08, 0.09, 0.1))
+    cells = A.seed_cells(spec)
+    assert cells == {(2, 1): ["tuned_5.0_0.087", "upright_5.0_0.087"],
+                     (1, 1): ["tuned_4.6_0.091", "upright_4.6_0.091"],
+                     (0, 0): ["tuned_4.0_0.08"]}
+    far = A.AtlasSpec(xd_c_des=(6.0, 7.0), l0_des=(0.08, 0.09))
+    with pytest.raises(ValueError, match="no seed: no preset is certified inside"):
+        A.atlas(far)
+
+
+@pytest.mark.parametrize("kw,words", [
+    (dict(xd_c_des=(5.0, 4.0)), "strictly increasing"),
+    (dict(xd_c_des=()), "non-empty"),
+    (dict(l0_des=(0.1, 1.5)), "must lie in [0, l0)"),
+    (dict(gains=("c", "xd_c_des")), "must be controller gains"),
+    (dict(gains=("c", "nope")), "nope"),
+    (dict(seeds=("paper",)), "no certified gait to start from"),
+    (dict(seeds=("nope",)), "unknown preset 'nope'"),
+    (dict(max_tune=0), "max_tune must be an int >= 1"),
+])
+def test_bad_specs_are_clear_errors(kw, words):
+    base = dict(xd_c_des=(5.0,), l0_des=(0.087,))
+    base.update(kw)
+    with pytest.raises(ValueError, match=words.replace("[", r"\[").replace("(", r"\(")
+                       .replace(")", r"\)")):
+        A.AtlasSpec(**base)
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("atlas") / "a.nc")
+    ds = A.atlas(A.AtlasSpec(**SPEC), out)
+    return out, ds
+
+
+def test_small_atlas_certifies_both_cells_with_the_schema(small):
+    out, ds = small
+    assert not os.path.exists(out + ".parts")
+    ds2 = A.open_atlas(out)
+    assert ds2["certified"].values.ravel().tolist() == [1, 1]
+    assert ds2["status"].attrs["flag_meanings"].split()[0] == "certified"
+    for v in ("certified", "status", "z", "multipliers_re", "multipliers_im",
+              "max_abs_multiplier", "mean_speed", "period", "step_length",
+              "perturbed_steps", "max_drop", "peak_leg_force", "peak_hip_torque",
+              "impact_loss", "hip_work", "cost_of_transport", "mean_theta", "min_theta",
+              "max_theta", *(f"gain_{n}" for n in A.GAINS)):
+        assert v in ds2, v
+    assert ds2["z"].dims == ("xd_c_des", "l0_des", "apex_coordinate")
+    assert ds2.attrs["param_m_c"] == 80.0 and "param_c" not in ds2.attrs
+    assert (ds2["max_abs_multiplier"].values <= 0.9).all()
+    assert (np.abs(ds2["speed_error"].values) <= 0.02).all()
+    assert (ds2["max_drop"].values >= 0.075).all()
+
+
+def test_certified_cell_agrees_with_the_independent_scipy_model(small):
+    _, ds = small
+    cell = ds.isel(xd_c_des=0, l0_des=0)  # (4.8, 0.087), reached by continuation
+    z = cell["z"].values
+    gains = {n: float(cell[f"gain_{n}"]) for n in A.GAINS}
+    p = RefParams(**gains, xd_c_des=4.8, l0_des=0.087)
+    x0 = np.array([0.0, z[0], z[1], z[2], z[3], z[4], 0.0, z[5], z[6], z[7]])
+    events, result = simulate_ref(x0, p, 2, phi_d0=z[8])
+    apex = [e for e in events if e[0] == "apex"][0]
+    x = apex[2]
+    back = np.array([x[1], x[2] - x[0], x[3], x[4], x[5], x[7], x[8], x[9], apex[3]])
+    np.testing.assert_allclose(back, z, atol=1e-7)  # one return of SciPy's map: z
+    np.testing.assert_allclose(x[0] / apex[1], float(cell["mean_speed"]), rtol=1e-8)
+    np.testing.assert_allclose(apex[1], float(cell["period"]), rtol=1e-8)
+    # the perturbed run, in SciPy: the apex lowered by 7.5 % survives 100 steps
+    xp = x0.copy()
+    xp[1] *= 1 - 0.075
+    _, result = simulate_ref(xp, p, 100, phi_d0=z[8], rtol=1e-10, atol=1e-10)
+    assert result == "completed"
+
+
+def test_a_cell_alone_equals_the_cell_in_the_atlas(small):
+    _, ds = small
+    alone = A.atlas(A.AtlasSpec(xd_c_des=(5.0,), l0_des=(0.087,), seeds=(SEED,)))
+    a, b = alone.isel(xd_c_des=0, l0_des=0), ds.isel(xd_c_des=1, l0_des=0)
+    for n in A.GAINS:
+        np.testing.assert_allclose(float(a[f"gain_{n}"]), float(b[f"gain_{n}"]),
+                                   rtol=1e-8)
+    np.testing.assert_allclose(a["z"].values, b["z"].values, atol=1e-8)
+
+
+def test_resume_after_an_interruption_gives_the_same_file(small, tmp_path):
+    out0, _ = small
+    out = str(tmp_path / "r.nc")
+    calls = []
+
+    def stop_after_first(msg):
+        calls.append(msg)
+        if len(calls) == 1:  # the first cell's line comes before it is saved
+            return
+        raise KeyboardInterrupt
+
+    with pytest.raises(A.AtlasInterrupted) as e:
+        A.atlas(A.AtlasSpec(**SPEC), out, log=stop_after_first)
+    assert e.value.saved == 1 and not os.path.exists(out)
+    with pytest.raises(ValueError, match="partial results in"):
+        A.open_atlas(out)
+    other = A.AtlasSpec(**{**SPEC, "max_tune": 5})
+    with pytest.raises(ValueError, match="different atlas"):
+        A.atlas(other, out)
+    A.atlas(A.AtlasSpec(**SPEC), out)
+    with open(out, "rb") as f, open(out0, "rb") as g:
+        assert f.read() == g.read()
+
+
+def test_stance_hip_work_is_the_energy_change_and_effort_is_finite():
+    pr = get("upright_5.0_0.087")
+    p, s, opts = pr.params(), Setpoints(*pr.setpoint), SolverOptions()
+    r = apex_map(np.asarray(pr.z), p, s, None, opts)
+    log = r.segments
+    dur = np.asarray(log.t1 - log.t0)
+    k = [i for i in range(len(dur)) if bool(log.stance[i]) and dur[i] > 0][0]
+    xs, w_net, w_pos, _, _ = _segment(log.x0[k], dur[k], log.phi_d[k], log.stance[k], p,
+                                      s, opts, 65)
+    de = float(energy(xs[-1], p) - energy(xs[0], p))
+    np.testing.assert_allclose(float(w_net), de, rtol=1e-6, atol=1e-6)
+    assert float(w_pos) >= float(w_net)
+    e = cycle_effort(np.asarray(pr.z), p, s).as_json()
+    assert all(np.isfinite(v) for v in e.values()), e
+    assert e["hip_work"] > 0 and e["impact_loss"] > 0 and e["peak_leg_force"] > 0
+    np.testing.assert_allclose(e["step_length"], float(r.x[0]), rtol=1e-9)
+
+
+def test_cli_atlas_json_and_errors(small, tmp_path, capsys):
+    from helpers import run_cli, strict_json
+
+    out = str(tmp_path / "c.nc")
+    code, so, _ = run_cli(["atlas", "--xd-des", "4.8,5.0", "--l0-des", "0.087",
+                           "--seed", SEED, "--out", out, "--json"], capsys)
+    assert code == 0
+    d = strict_json(so)
+    assert d["certified"] == 2 and d["status"]["certified"] == 2
+    with open(out, "rb") as f, open(small[0], "rb") as g:
+        assert f.read() == g.read()
+    code, _, err = run_cli(["atlas", "--xd-des", "4.8,5.0", "--l0-des", "0.087",
+                            "--out", out], capsys)
+    assert code == 2 and "exists; pass --force" in err
+    code, _, err = run_cli(["atlas", "--xd-des", "6:7:2", "--l0-des", "0.087",
+                            "--out", str(tmp_path / "n.nc")], capsys)
+    assert code == 2 and "no seed" in err
+    bad = tmp_path / "bad.nc"
+    bad.write_text("not netcdf")
+    with pytest.raises(ValueError, match="not a netCDF atlas"):
+        A.open_atlas(str(bad))
+    json.dumps(d)

@@ -1,0 +1,661 @@
+"""The stable-gait atlas: a certified gait, with its gains, for every set-point of a grid.
+
+`atlas(AtlasSpec(...), out=...)` (command line: `ultmodel atlas`) walks a grid of
+set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
+
+1. Seeds: the gain presets (`presets.PRESETS`) whose certified set-point lies in the
+   grid, each at its nearest cell.
+2. Waves: a cell's wave is its grid distance (4-neighbour steps) from the nearest seed
+   cell. Cells are solved wave by wave; a cell of wave `k` starts from the certified
+   cells of wave `k - 1` next to it (their gains and cycles; the one with the smallest
+   max |lambda| first, at most `max_starts` of them). Then passes: each retries every
+   uncertified cell next to a certified cell it has not started from, from the records
+   as they stood at the end of the pass before, until no such cell is left. A cell
+   depends only on earlier waves and passes, so a resumed run gives the same file.
+3. From a start (gains `g`, cycle `z` at set-point `s0`) to the cell's set-point `s`:
+   the path `s0 -> s` is cut into `n` equal steps (`n = 1`, then `subdivisions`); at
+   each, Newton from the last cycle with the gains so far, then gradient steps on the
+   gains (`tuning.tune_gains`: stability and speed terms, plus the posture term when a
+   band is given) where the cycle is not stable or its speed misses `xd_c_des`; where
+   the end's gait is stable and on speed but falls from the -7.5 % start, gradient
+   steps with the robustness term too (`Objective.robustness`).
+4. Certification, independent of the optimiser (`certify`): Newton anew from the found
+   cycle with the found gains, residual <= 1e-9, max |lambda| <= 0.9, mean speed within
+   2 % of `xd_c_des`, 100 steps survived from the apex lowered by 7.5 % in a separate
+   simulation, and, when asked, the posture inside the band.
+
+Each certified cell also carries its robustness (`perturbed_steps`, `max_drop`: the
+largest apex-height drop survived for 100 steps, by bisection up to 20 %) and effort
+(`effort.Effort`). Progress: one JSON record per finished cell in `OUT.parts/`
+(atomic writes); the same command resumes; the netCDF file is written atomically at
+the end (docs/atlas.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import sys
+
+import numpy as np
+
+from .params import Params, Setpoints, Thresholds, as_dict, validate
+from .posture import PostureBand
+from .return_maps import SECTIONS
+from .solver import SolverOptions
+
+#: why a cell has no certified gait (CF flag_values / flag_meanings of `status`)
+STATUS = {
+    0: "certified",
+    1: "no_cycle",  # Newton did not converge from any start
+    2: "unstable",  # a cycle, max |lambda| > radius
+    3: "speed_error",  # a stable cycle, mean speed off by more than speed_tol
+    4: "falls",  # stable and on speed, but falls within 100 steps from -7.5 %
+    5: "posture",  # certified otherwise, posture outside the band
+    6: "no_start",  # no certified neighbour in the wave before (nor a seed)
+    7: "error",  # an exception inside the cell's solve (message in the log)
+    8: "not_run",
+}
+CODE = {v: k for k, v in STATUS.items()}
+
+GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
+RESIDUAL_TOL = 1e-9
+RADIUS = 0.9
+SPEED_TOL = 0.02
+FRACTION = 0.075
+N_STEPS = 100
+MAX_DROP = 0.2
+DROP_BISECTIONS = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class AtlasSpec:
+    """Everything that defines an atlas (and so its file)."""
+
+    xd_c_des: tuple
+    l0_des: tuple
+    params: Params = Params()  # body (and the gains of the cells' starts)
+    thresholds: Thresholds = Thresholds()
+    gains: tuple = GAINS  # the gains tuned
+    seeds: tuple = ()  # preset names (empty: every preset certified in the grid)
+    posture: PostureBand | None = None  # certify the posture too (None: report only)
+    max_tune: int = 60  # gradient steps per tuning run
+    max_starts: int = 2  # neighbours tried per cell
+    subdivisions: int = 3  # steps from a neighbour's set-point when one step fails
+    opts: SolverOptions = SolverOptions()
+
+    def __post_init__(self):
+        from .tuning import check_gain_names
+
+        for name in ("xd_c_des", "l0_des"):
+            v = np.asarray(getattr(self, name), float)
+            if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
+                raise ValueError(f"atlas axis {name} must be a non-empty list of finite "
+                                 f"numbers")
+            if v.size > 1 and not np.all(np.diff(v) > 0):
+                raise ValueError(f"atlas axis {name} must be strictly increasing")
+            object.__setattr__(self, name, tuple(float(x) for x in v))
+        bad = [v for v in self.l0_des if not 0.0 <= v < float(self.params.l0)]
+        if bad:
+            raise ValueError(f"atlas axis l0_des must lie in [0, l0) = [0, "
+                             f"{float(self.params.l0)}) m, got {bad}")
+        names = check_gain_names(self.gains)
+        if any(n not in GAINS for n in names):
+            raise ValueError(f"atlas gains must be controller gains ({', '.join(GAINS)}), "
+                             f"got {', '.join(names)}")
+        object.__setattr__(self, "gains", names)
+        from .presets import PRESETS, get
+
+        for s in self.seeds:
+            if get(s).setpoint is None:
+                raise ValueError(f"preset {s!r} has no certified gait to start from; "
+                                 f"seeds: " + ", ".join(
+                                     n for n, p in PRESETS.items() if p.setpoint))
+        if not self.seeds:
+            object.__setattr__(self, "seeds", tuple(
+                n for n, p in PRESETS.items() if p.setpoint is not None))
+        for name in ("max_tune", "max_starts", "subdivisions"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        validate(self.params, Setpoints(), self.thresholds)
+
+    @property
+    def shape(self):
+        return (len(self.xd_c_des), len(self.l0_des))
+
+    def config(self) -> dict:
+        """What a resumed run must share with the run it resumes (JSON)."""
+        p = as_dict(self.params, Setpoints(), self.thresholds)
+        return {"xd_c_des": list(self.xd_c_des), "l0_des": list(self.l0_des),
+                "params": {k: v for k, v in p.items() if k not in ("xd_c_des", "l0_des")},
+                "gains": list(self.gains), "seeds": list(self.seeds),
+                "posture": None if self.posture is None else dataclasses.asdict(
+                    self.posture),
+                "max_tune": self.max_tune, "max_starts": self.max_starts,
+                "subdivisions": self.subdivisions, "opts": self.opts.describe()}
+
+
+# ---------------------------------------------------------------- one cell
+
+
+def _params(base: Params, gains: dict) -> Params:
+    return dataclasses.replace(base, **{k: float(v) for k, v in gains.items()})
+
+
+def _survives(z, params, setpoints, thresholds, opts, fraction) -> int:
+    from .perturbation import perturbed_survival
+
+    sim = perturbed_survival(np.asarray(z), params, setpoints, thresholds,
+                             fraction=fraction, n_steps=N_STEPS, opts=opts)
+    return int(sim.steps_completed)
+
+
+def max_drop(z, params, setpoints, thresholds=None, opts=None, *, known: float = 0.0):
+    """The largest relative apex-height drop (up to `MAX_DROP`) from which the cycle's
+    apex survives `N_STEPS` steps: `MAX_DROP` if it survives that, else bisection in
+    `[known, MAX_DROP]` (`known`: a drop known to be survived) to within
+    `(MAX_DROP - known) / 2**DROP_BISECTIONS`; the value returned is survived."""
+    thresholds = Thresholds() if thresholds is None else thresholds
+    opts = SolverOptions() if opts is None else opts
+    if _survives(z, params, setpoints, thresholds, opts, MAX_DROP) >= N_STEPS:
+        return MAX_DROP
+    lo, hi = known, MAX_DROP
+    for _ in range(DROP_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if _survives(z, params, setpoints, thresholds, opts, mid) >= N_STEPS:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def certify(params: Params, setpoints: Setpoints, thresholds: Thresholds | None = None,
+            *, z0, opts: SolverOptions | None = None, posture: PostureBand | None = None,
+            robustness: bool = True) -> dict:
+    """Verify a gait from scratch: Newton from `z0` with these gains, then the checks
+    of the module docstring. Returns the cell's record (JSON-ready): `status`
+    (a `STATUS` label), the cycle and, where certified and `robustness`, its robustness
+    and effort."""
+    from .cycles import CycleResult, find_limit_cycle
+    from .effort import cycle_effort
+    from .tuning import cycle_speed
+
+    thresholds = Thresholds() if thresholds is None else thresholds
+    opts = SolverOptions() if opts is None else opts
+    c = find_limit_cycle(params, setpoints, thresholds, z0=np.asarray(z0, float),
+                         posture=True, opts=opts)
+    rec = {"gains": {n: float(getattr(params, n)) for n in GAINS},
+           "residual": c.residual, "z": [float(v) for v in c.z],
+           "multipliers": [[float(m.real), float(m.imag)] for m in c.multipliers],
+           "max_abs_multiplier": c.spectral_radius, "period": c.period}
+    if c.result != CycleResult.CONVERGED or not c.residual <= RESIDUAL_TOL:
+        rec["status"] = "no_cycle"
+        return rec
+    xd = float(setpoints.xd_c_des)
+    speed = float(cycle_speed(c.z, params, setpoints, thresholds, opts))
+    rec.update(mean_speed=speed, speed_error=(speed - xd) / xd,
+               step_length=speed * c.period, **c.posture.as_json())
+    rec["perturbed_steps"] = _survives(c.z, params, setpoints, thresholds, opts, FRACTION)
+    in_band = posture is None or posture.contains(c.posture)
+    if c.spectral_radius > RADIUS:
+        rec["status"] = "unstable"
+    elif abs(rec["speed_error"]) > SPEED_TOL:
+        rec["status"] = "speed_error"
+    elif rec["perturbed_steps"] < N_STEPS:
+        rec["status"] = "falls"
+    elif not in_band:
+        rec["status"] = "posture"
+    else:
+        rec["status"] = "certified"
+    if rec["status"] == "certified" and robustness:
+        rec["max_drop"] = max_drop(c.z, params, setpoints, thresholds, opts,
+                                   known=FRACTION)
+        rec.update(cycle_effort(c.z, params, setpoints, thresholds, opts=opts).as_json())
+    return rec
+
+
+def _objective(band, robustness=False):
+    """Stability and speed terms; the posture term with a band; the robustness term
+    (the apex lowered by 7.5 %, 3 hops) when asked."""
+    from .tuning import Objective
+
+    kw = {"robustness": 1.0} if robustness else {}
+    if band is None:
+        return Objective(stability=1.0, speed=1.0, **kw)
+    return Objective(stability=1.0, speed=1.0, posture=1.0, posture_band=band, **kw)
+
+
+def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
+    """From a certified start (`gains`, `z`, `setpoint`) to `setpoint` (module
+    docstring, step 3); returns the certified record of the end, or the last failure."""
+    from .cycles import CycleResult, find_limit_cycle
+    from .tuning import cycle_speed, tune_gains
+
+    s0 = np.asarray(start["setpoint"], float)
+    s1 = np.asarray(setpoint, float)
+    last = None
+    tune_steps = 0
+    for n in (1, spec.subdivisions) if spec.subdivisions > 1 else (1,):
+        gains, z = dict(start["gains"]), np.asarray(start["z"], float)
+        ok = True
+        for k in range(1, n + 1):
+            s = Setpoints(*(s0 + (s1 - s0) * k / n))
+            p = _params(spec.params, gains)
+            c = find_limit_cycle(p, s, spec.thresholds, z0=z, posture=False,
+                                 opts=spec.opts)
+            if c.result != CycleResult.CONVERGED:
+                ok = False
+                break
+            z = c.z
+            speed_err = abs(float(cycle_speed(z, p, s, spec.thresholds, spec.opts))
+                            / float(s.xd_c_des) - 1.0)
+            if c.spectral_radius <= RADIUS and speed_err <= SPEED_TOL and k < n:
+                continue  # an intermediate step needs no tuning
+            try:
+                r = tune_gains(p, s, spec.thresholds, z0=z, gains=spec.gains,
+                               objective=_objective(spec.posture if k == n else None),
+                               max_iterations=spec.max_tune, target_radius=RADIUS,
+                               speed_tol=SPEED_TOL, opts=spec.opts)
+            except ValueError as e:  # no cycle to tune from, objective not finite
+                log(f"  tuning at {tuple(float(v) for v in s0 + (s1 - s0) * k / n)}: {e}")
+                ok = False
+                break
+            tune_steps += len(r.history)
+            if r.cycle_after.result == CycleResult.CONVERGED:
+                gains.update({n_: float(getattr(r.params, n_)) for n_ in spec.gains})
+                z = r.cycle_after.z
+        if not ok:
+            continue
+        rec = certify(_params(spec.params, gains), Setpoints(*s1), spec.thresholds, z0=z,
+                      opts=spec.opts, posture=spec.posture)
+        if rec["status"] == "falls":
+            p = _params(spec.params, gains)
+            try:
+                r = tune_gains(p, Setpoints(*s1), spec.thresholds, z0=np.asarray(rec["z"]),
+                               gains=spec.gains, objective=_objective(spec.posture, True),
+                               max_iterations=spec.max_tune, target_radius=RADIUS,
+                               speed_tol=SPEED_TOL, opts=spec.opts)
+                tune_steps += len(r.history)
+                if r.cycle_after.result == CycleResult.CONVERGED:
+                    g2 = dict(gains, **{n_: float(getattr(r.params, n_))
+                                        for n_ in spec.gains})
+                    rec2 = certify(_params(spec.params, g2), Setpoints(*s1),
+                                   spec.thresholds, z0=r.cycle_after.z, opts=spec.opts,
+                                   posture=spec.posture)
+                    if rec2["status"] == "certified":
+                        rec = rec2
+            except ValueError as e:
+                log(f"  robustness tuning at {tuple(s1)}: {e}")
+        rec["tune_steps"] = tune_steps
+        rec["path_steps"] = n
+        if rec["status"] == "certified":
+            return rec
+        last = rec
+    if last is None:
+        return {"status": "no_cycle", "tune_steps": tune_steps}
+    return last
+
+
+# ---------------------------------------------------------------- the grid
+
+
+def seed_cells(spec: AtlasSpec) -> dict:
+    """`{(i, j): [preset names]}`: each seed preset at the grid cell nearest its
+    certified set-point (grid spacings as the unit); presets outside the grid's box
+    (by more than half a spacing) are left out."""
+    from .presets import get
+
+    xd, l0 = np.asarray(spec.xd_c_des), np.asarray(spec.l0_des)
+    hx = np.min(np.diff(xd)) if xd.size > 1 else 1.0
+    hl = np.min(np.diff(l0)) if l0.size > 1 else 1.0
+    out: dict = {}
+    for name in spec.seeds:
+        sx, sl = get(name).setpoint
+        if not (xd[0] - hx / 2 <= sx <= xd[-1] + hx / 2
+                and l0[0] - hl / 2 <= sl <= l0[-1] + hl / 2):
+            continue
+        i, j = int(np.argmin(np.abs(xd - sx))), int(np.argmin(np.abs(l0 - sl)))
+        out.setdefault((i, j), []).append(name)
+    return out
+
+
+def waves(shape, seeds) -> np.ndarray:
+    """Grid distance (4-neighbour steps) of every cell from the nearest seed cell (-1:
+    no seed)."""
+    dist = np.full(shape, -1, int)
+    front = sorted(seeds)
+    for c in front:
+        dist[c] = 0
+    k = 0
+    while front:
+        k += 1
+        nxt = []
+        for i, j in front:
+            for a, b in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)):
+                if 0 <= a < shape[0] and 0 <= b < shape[1] and dist[a, b] < 0:
+                    dist[a, b] = k
+                    nxt.append((a, b))
+        front = sorted(nxt)
+    return dist
+
+
+def _write_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, sort_keys=True)
+    os.replace(tmp, path)
+
+
+class AtlasInterrupted(KeyboardInterrupt):
+    def __init__(self, saved, total, parts):
+        super().__init__(f"{saved} of {total} cells saved in {parts}")
+        self.saved, self.total, self.parts = saved, total, parts
+
+
+def _neighbours(i, j):
+    return ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1))
+
+
+def _starts_from(spec, cells) -> list:
+    """Starts (module docstring) from certified records, smallest max |lambda| first."""
+    cells = sorted(cells, key=lambda r: (r["max_abs_multiplier"], r["i"], r["j"]))
+    return [{"gains": r["gains"], "z": r["z"],
+             "setpoint": (spec.xd_c_des[r["i"]], spec.l0_des[r["j"]]),
+             "from": f"cell {r['i']},{r['j']}"} for r in cells[:spec.max_starts]]
+
+
+def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
+          log=None, force: bool = False, max_passes: int | None = None):
+    """Run the atlas (module docstring); returns its `xarray.Dataset`, written to
+    `out` when given. `log(message)` gets a line per cell attempt.
+
+    Pass 0 solves the cells wave by wave. Each later pass retries, from the records as
+    they stood at the end of the pass before, every uncertified cell next to a
+    certified one it has not started from yet; the passes end when none is left (or
+    after `max_passes`)."""
+    log = (lambda m: None) if log is None else log
+    seeds = seed_cells(spec)
+    if not seeds:
+        from .presets import get
+
+        raise ValueError("no seed: no preset is certified inside the grid (" + ", ".join(
+            f"{n} at {get(n).setpoint}" for n in spec.seeds) + "); widen the grid to "
+            "hold one of these set-points")
+    dist = waves(spec.shape, seeds)
+    done: dict = {}  # (i, j, pass) -> record, from an interrupted run
+    parts = None
+    if out is not None:
+        parts = out + ".parts"
+        os.makedirs(parts, exist_ok=True)
+        meta = os.path.join(parts, "meta.json")
+        cfg = spec.config()
+        if os.path.exists(meta):
+            with open(meta) as f:
+                old = json.load(f)
+            if old != json.loads(json.dumps(cfg)):
+                if not force:
+                    raise ValueError(f"{parts} holds partial results of a different atlas "
+                                     f"(other grid, gains, seeds or options); rerun that "
+                                     f"command, or pass --force to start anew")
+                shutil.rmtree(parts)
+                os.makedirs(parts)
+        _write_json(meta, cfg)
+        for name in sorted(os.listdir(parts)):
+            if name.startswith("cell_") and name.endswith(".json"):
+                try:
+                    with open(os.path.join(parts, name)) as f:
+                        r = json.load(f)
+                    done[(int(r["i"]), int(r["j"]), int(r["pass"]))] = r
+                except (OSError, ValueError, KeyError):
+                    continue  # a partial file: the cell runs again
+    n_total = spec.shape[0] * spec.shape[1]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_total, desc="atlas", unit="cell", file=sys.stderr)
+    records: dict = {}
+    saved = {(i, j) for i, j, _ in done}
+
+    def run(i, j, q, starts, tried):
+        key = (i, j, q)
+        if key in done:
+            return done[key]
+        rec = _cell(spec, i, j, starts, log)
+        rec.update(i=i, j=j, wave=int(dist[i, j]), tried=tried + [s["from"]
+                                                                  for s in starts])
+        rec["pass"] = q
+        if parts is not None:
+            _write_json(os.path.join(parts, f"cell_{i:04d}_{j:04d}_{q:03d}.json"), rec)
+            saved.add((i, j))
+        return rec
+
+    def tick(q):
+        if bar is not None:
+            bar.set_postfix({"pass": q, "certified": sum(
+                r["status"] == "certified" for r in records.values())})
+
+    try:
+        for k in range(int(dist.max()) + 1):  # pass 0: the waves
+            for i, j in zip(*np.nonzero(dist == k), strict=True):
+                i, j = int(i), int(j)
+                if k == 0:
+                    from .presets import get
+
+                    starts = [{"gains": get(n).gains, "z": get(n).z,
+                               "setpoint": get(n).setpoint, "from": n}
+                              for n in seeds[(i, j)]]
+                else:
+                    starts = _starts_from(spec, [
+                        records[c] for c in _neighbours(i, j)
+                        if c in records and dist[c] == k - 1
+                        and records[c]["status"] == "certified"])
+                records[(i, j)] = run(i, j, 0, starts, [])
+                if bar is not None:
+                    bar.update(1)
+                tick(0)
+        q = 0
+        while max_passes is None or q < max_passes:
+            q += 1
+            snap = dict(records)
+            new = {}
+            for (i, j), r in sorted(snap.items()):
+                if r["status"] == "certified":
+                    continue
+                cand = [snap[c] for c in _neighbours(i, j) if c in snap
+                        and snap[c]["status"] == "certified"
+                        and f"cell {c[0]},{c[1]}" not in r["tried"]]
+                if cand:
+                    new[(i, j)] = run(i, j, q, _starts_from(spec, cand), r["tried"])
+            if not new:
+                break
+            records.update(new)
+            tick(q)
+    except KeyboardInterrupt:
+        raise AtlasInterrupted(len(saved), n_total, parts) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    ds = to_dataset(spec, records)
+    if out is not None:
+        from .sweep_io import write_dataset
+
+        write_dataset(ds, out)
+        shutil.rmtree(parts, ignore_errors=True)
+    return ds
+
+
+def _cell(spec, i, j, starts, log) -> dict:
+    sp = (spec.xd_c_des[i], spec.l0_des[j])
+    if not starts:
+        log(f"cell ({sp[0]:g}, {sp[1]:g}): no certified neighbour")
+        return {"status": "no_start", "start": ""}
+    rec = None
+    for st in starts:
+        try:
+            rec = _reach(spec, st, sp, log)
+        except Exception as e:  # noqa: BLE001  (one cell never takes the atlas down)
+            log(f"cell ({sp[0]:g}, {sp[1]:g}) from {st['from']}: error "
+                f"{type(e).__name__}: {e}")
+            rec = {"status": "error", "message": f"{type(e).__name__}: {e}"}
+        rec["start"] = st["from"]
+        if rec["status"] == "certified":
+            break
+    log(f"cell ({sp[0]:g}, {sp[1]:g}) from {rec['start']}: {rec['status']}"
+        + (f", max|lambda| {rec['max_abs_multiplier']:.3f}"
+           if rec.get("max_abs_multiplier") is not None else ""))
+    return rec
+
+
+# ---------------------------------------------------------------- the file
+
+_FLOATS = {
+    "max_abs_multiplier": ("largest multiplier modulus (structural zeros included)", ""),
+    "residual": ("Newton residual max |P(z) - z| of the re-verification", ""),
+    "mean_speed": ("mean forward trunk speed over the period", "m s-1"),
+    "speed_error": ("(mean_speed - xd_c_des) / xd_c_des", "1"),
+    "period": ("apex-to-apex period", "s"),
+    "step_length": ("trunk travel per period", "m"),
+    "mean_theta": ("time-weighted mean trunk inclination", "rad"),
+    "min_theta": ("least trunk inclination over the period", "rad"),
+    "max_theta": ("largest trunk inclination over the period", "rad"),
+    "max_drop": (f"largest relative apex-height drop survived for {N_STEPS} steps "
+                 f"(bisection, up to {MAX_DROP})", "1"),
+    "peak_leg_force": ("largest leg spring force in stance", "N"),
+    "peak_hip_torque": ("largest |hip torque| over the period", "N m"),
+    "impact_loss": ("foot kinetic energy lost at touchdown, per step", "J"),
+    "hip_work": ("positive work of the hip torque per step", "J"),
+    "hip_work_net": ("net work of the hip torque per step", "J"),
+    "cost_of_transport": ("hip_work / ((m_c + m_f) g step_length)", "1"),
+}
+
+
+def to_dataset(spec: AtlasSpec, records: dict):
+    """The atlas as an `xarray.Dataset` (schema: docs/atlas.md); cells without a
+    record are `not_run`."""
+    import xarray as xr
+
+    from .sweep_io import versions
+
+    shape = spec.shape
+    nz = len(SECTIONS["apex"])
+    dims = ("xd_c_des", "l0_des")
+
+    def grid(key, fill=np.nan, dtype=float):
+        a = np.full(shape, fill, dtype)
+        for (i, j), r in records.items():
+            v = r.get(key)
+            if v is not None:
+                a[i, j] = v
+        return a
+
+    status = np.full(shape, CODE["not_run"], np.int32)
+    for (i, j), r in records.items():
+        status[i, j] = CODE[r["status"]]
+    certified = status == CODE["certified"]
+    z = np.full(shape + (nz,), np.nan)
+    mre = np.full(shape + (nz,), np.nan)
+    mim = np.full(shape + (nz,), np.nan)
+    for (i, j), r in records.items():
+        if r.get("z") is not None and "residual" in r:
+            z[i, j] = r["z"]
+            m = np.asarray(r["multipliers"], float)
+            mre[i, j], mim[i, j] = m[:, 0], m[:, 1]
+    codes = sorted(STATUS)
+    data = {
+        "certified": (dims, certified.astype(np.int8),
+                      {"long_name": "a certified stable gait (1) or none (0)",
+                       "flag_values": np.array([0, 1], np.int8),
+                       "flag_meanings": "not_certified certified"}),
+        "status": (dims, status, {"long_name": "why the cell is or is not certified",
+                                  "flag_values": np.array(codes, np.int32),
+                                  "flag_meanings": " ".join(STATUS[c] for c in codes)}),
+        "z": (dims + ("apex_coordinate",), z,
+              {"long_name": "the cycle's apex point (re-verified)"}),
+        "multipliers_re": (dims + ("multiplier",), mre,
+                           {"long_name": "Floquet multipliers, real part, by decreasing "
+                                         "modulus"}),
+        "multipliers_im": (dims + ("multiplier",), mim,
+                           {"long_name": "Floquet multipliers, imaginary part"}),
+        "perturbed_steps": (dims, grid("perturbed_steps", -1, np.int32),
+                            {"long_name": f"steps survived (of {N_STEPS}) from the apex "
+                                          f"lowered by {FRACTION} (-1: no cycle)"}),
+        "wave": (dims, grid("wave", -1, np.int32),
+                 {"long_name": "grid distance from the nearest seed cell"}),
+        "tune_steps": (dims, grid("tune_steps", 0, np.int32),
+                       {"long_name": "gradient steps taken for this cell"}),
+    }
+    for n in GAINS:
+        data[f"gain_{n}"] = (dims, np.where(certified, grid_gain(records, shape, n),
+                                            np.nan),
+                             {"long_name": f"controller gain {n} of the certified gait"
+                                           + (" (tuned)" if n in spec.gains else
+                                              " (not tuned: the start's value)")})
+    for name, (long, units) in _FLOATS.items():
+        data[name] = (dims, grid(name), {"long_name": long, "units": units})
+    coords = {"xd_c_des": ("xd_c_des", np.asarray(spec.xd_c_des), {"units": "m s-1"}),
+              "l0_des": ("l0_des", np.asarray(spec.l0_des), {"units": "m"}),
+              "apex_coordinate": ("apex_coordinate", list(SECTIONS["apex"])),
+              "multiplier": ("multiplier", np.arange(nz, dtype=np.int32))}
+    ds = xr.Dataset(data, coords=coords)
+    starts = {f"{i},{j}": r.get("start", "") for (i, j), r in sorted(records.items())}
+    attrs = {"title": "ULT-model stable-gait atlas", "complete": int(
+        len(records) == shape[0] * shape[1]),
+        "config": json.dumps(spec.config(), sort_keys=True),
+        "tuned_gains": " ".join(spec.gains), "seeds": " ".join(spec.seeds),
+        "starts": json.dumps(starts, sort_keys=True),
+        "certified_when": (f"Newton residual <= {RESIDUAL_TOL}, max|lambda| <= {RADIUS}, "
+                           f"|speed_error| <= {SPEED_TOL}, {N_STEPS} steps from the apex "
+                           f"lowered by {FRACTION}"
+                           + ("" if spec.posture is None else ", posture in band")),
+        "status_codes": json.dumps({STATUS[c]: c for c in codes})}
+    pd = as_dict(spec.params, Setpoints(), spec.thresholds)
+    for k, v in pd.items():
+        if k not in ("xd_c_des", "l0_des") and k not in GAINS:
+            attrs[f"param_{k}"] = v
+    if spec.posture is not None:
+        for k, v in dataclasses.asdict(spec.posture).items():
+            attrs[f"posture_{k}"] = v
+    for k, v in spec.opts.describe().items():
+        attrs[f"solver_{k}"] = v
+    for k, v in versions().items():
+        attrs[f"version_{k}"] = v
+    ds.attrs.update(attrs)
+    return ds
+
+
+def grid_gain(records, shape, name):
+    a = np.full(shape, np.nan)
+    for (i, j), r in records.items():
+        if "gains" in r:
+            a[i, j] = r["gains"][name]
+    return a
+
+
+def open_atlas(path: str):
+    """Open a finished atlas file (refuses a partial or foreign one)."""
+    import xarray as xr
+
+    if not os.path.exists(path):
+        if os.path.isdir(path + ".parts"):
+            raise ValueError(f"{path} is not complete (partial results in {path}.parts); "
+                             "rerun the same atlas command to finish it")
+        raise ValueError(f"no such atlas file: {path}")
+    try:
+        ds = xr.open_dataset(path, engine="scipy").load()
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"{path} is not a netCDF atlas written by `ultmodel atlas` "
+                         f"({type(e).__name__})") from None
+    if ds.attrs.get("title") != "ULT-model stable-gait atlas" or "certified" not in ds:
+        raise ValueError(f"{path} is not an atlas written by `ultmodel atlas`")
+    if int(ds.attrs.get("complete", 0)) != 1:
+        raise ValueError(f"{path} is a partial atlas")
+    return ds
+
+
+__all__ = ["CODE", "STATUS", "AtlasInterrupted", "AtlasSpec", "atlas", "certify",
+           "max_drop", "open_atlas", "seed_cells", "to_dataset", "waves"]
+
