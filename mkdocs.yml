@@ -16,6 +16,8 @@ nav:
   - Steps-to-fall maps: sweeps.md
   - Limit cycles: cycles.md
   - Gain tuning: tuning.md
+  - Gain presets: presets.md
+  - The gait atlas: atlas.md
   - The paper's experiments: paper.md
   - Choosing a solver: solvers.md
   - Command line: cli.md

@@ -181,3 +181,84 @@ def test_cli_atlas_json_and_errors(small, tmp_path, capsys):
     with pytest.raises(ValueError, match="not a netCDF atlas"):
         A.open_atlas(str(bad))
     json.dumps(d)
+
+
+# ---------------------------------------------------------------- gain schedules
+
+
+def test_schedule_gives_a_certified_cells_gains_at_its_setpoint(small):
+    from ultmodel_jax.schedule import GainSchedule
+
+    out, ds = small
+    sch = GainSchedule.from_atlas(out)
+    for i, xd in enumerate((4.8, 5.0)):
+        g = sch.gains_at(xd, 0.087)
+        assert g == {n: float(ds[f"gain_{n}"].values[i, 0]) for n in A.GAINS}
+    mid = sch.gains_at(4.9, 0.087)
+    for n in A.GAINS:
+        np.testing.assert_allclose(mid[n], 0.5 * float(ds[f"gain_{n}"].values.sum()),
+                                   rtol=1e-12)
+    with pytest.raises(ValueError, match=r"xd_c_des=5.1 is outside the atlas grid"):
+        sch.gains_at(5.1, 0.087)
+    with pytest.raises(ValueError, match=r"l0_des=0.09 is outside the atlas grid"):
+        sch.gains_at(5.0, 0.09)
+    holed = GainSchedule(sch.xd_c_des, sch.l0_des, sch.gains,
+                         np.array([[True], [False]]), sch.z, "holed")
+    assert holed.gains_at(4.8, 0.087) == sch.gains_at(4.8, 0.087)
+    with pytest.raises(ValueError, match=r"outside the certified region.*\(5, 0.087\)"):
+        holed.gains_at(4.9, 0.087)
+
+
+def test_ramp_legs():
+    from ultmodel_jax.schedule import ramp
+
+    np.testing.assert_allclose(ramp("1:2:3,2:1:3"), [1, 1.5, 2, 1.5, 1])
+    for bad in ("1:2", "1:2:1", "a:2:3", ""):
+        with pytest.raises(ValueError):
+            ramp(bad)
+
+
+def test_scheduled_run_at_a_fixed_node_is_the_plain_run_and_a_ramp_survives(small):
+    from ultmodel_jax.params import Params
+    from ultmodel_jax.schedule import GainSchedule, simulate_scheduled
+    from ultmodel_jax.simulation import simulate
+
+    out, ds = small
+    sch = GainSchedule.from_atlas(out)
+    x0, phi = sch.nearest_cycle(4.8, 0.087)
+    sp = np.tile([4.8, 0.087], (7, 1))
+    sim, _ = simulate_scheduled(x0, Params(), sch, sp, phi_d0=phi)
+    g = sch.gains_at(4.8, 0.087)
+    plain = simulate(x0, Params(**g), Setpoints(4.8, 0.087), n_steps=6,
+                     phi_d0=phi)
+    np.testing.assert_allclose(np.asarray(sim.touchdown.state),
+                               np.asarray(plain.touchdown.state), rtol=0, atol=1e-12)
+    up_down = np.stack([np.r_[np.linspace(4.8, 5.0, 4), np.linspace(5.0, 4.8, 4)[1:]],
+                        np.full(7, 0.087)], 1)
+    sim, gains = simulate_scheduled(x0, Params(), sch, up_down, phi_d0=phi)
+    assert int(sim.steps_completed) == 6 and int(sim.result) == 0
+    # the touchdown law at touchdown k ran with entry k's gains and set-point
+    td = np.asarray(sim.touchdown.state)
+    k = 3
+    law = gains[k][3] + gains[k][2] * (up_down[k, 0] - td[k, 5])
+    np.testing.assert_allclose(float(sim.touchdown.phi_d[k]), law, rtol=1e-13)
+
+
+def test_cli_simulate_with_a_schedule(small, capsys):
+    from helpers import run_cli, strict_json
+
+    out, _ = small
+    code, so, _ = run_cli(["simulate", "--schedule", out, "--xd-des-ramp",
+                           "4.8:5.0:3,5.0:4.8:3", "--l0-des", "0.087", "--json"], capsys)
+    assert code == 0
+    d = strict_json(so)
+    assert d["start"] == "atlas_cycle" and d["steps_completed"] == 5
+    np.testing.assert_allclose(d["schedule"]["xd_c_des"], [4.8, 4.9, 5.0, 4.9, 4.8, 4.8],
+                               rtol=1e-15)
+    code, _, err = run_cli(["simulate", "--schedule", out, "--xd-des", "5.5",
+                            "--l0-des", "0.087"], capsys)
+    assert code == 2 and "xd_c_des=5.5 is outside the atlas grid" in err
+    code, _, err = run_cli(["simulate", "--schedule", out + ".nope"], capsys)
+    assert code == 2 and "no such atlas file" in err
+    code, _, err = run_cli(["simulate", "--xd-des-ramp", "4.8:5:3"], capsys)
+    assert code == 2 and "needs --schedule" in err

@@ -260,7 +260,8 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
                                max_iterations=spec.max_tune, target_radius=RADIUS,
                                speed_tol=SPEED_TOL, opts=spec.opts)
             except ValueError as e:  # no cycle to tune from, objective not finite
-                log(f"  tuning at {tuple(float(v) for v in s0 + (s1 - s0) * k / n)}: {e}")
+                at = s0 + (s1 - s0) * k / n
+                log(f"  tuning at ({at[0]:g}, {at[1]:g}): {e}")
                 ok = False
                 break
             tune_steps += len(r.history)
@@ -288,7 +289,7 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
                     if rec2["status"] == "certified":
                         rec = rec2
             except ValueError as e:
-                log(f"  robustness tuning at {tuple(s1)}: {e}")
+                log(f"  robustness tuning at ({s1[0]:g}, {s1[1]:g}): {e}")
         rec["tune_steps"] = tune_steps
         rec["path_steps"] = n
         if rec["status"] == "certified":

@@ -179,17 +179,57 @@ class _Run:
     x0: np.ndarray
     start: str  # the start's name ("state" for an explicit --state)
     sim: object  # simulation.Simulation
+    schedule: dict | None = None  # --schedule: set-points and gains per touchdown
 
 
 def _run(args) -> _Run:
     from .simulation import simulate
 
     p, s, t = _model(args)
-    x0, start = _state(args, p, s)
     if args.steps < 1:
         raise CLIError(f"--steps must be >= 1, got {args.steps}")
+    if getattr(args, "schedule", None) is not None:
+        return _run_scheduled(args, p, s, t)
+    if getattr(args, "xd_des_ramp", None) is not None:
+        raise CLIError("--xd-des-ramp needs --schedule ATLAS.nc (the gains at each "
+                       "set-point)")
+    x0, start = _state(args, p, s)
     sim = simulate(x0, p, s, n_steps=args.steps, phi_d0=args.phi_d, thresholds=t)
     return _Run(p, s, t, x0, start, sim)
+
+
+def _run_scheduled(args, p, s, t) -> _Run:
+    """`--schedule`: the gains from an atlas at each step's set-point (`schedule`)."""
+    from .schedule import GainSchedule, ramp, simulate_scheduled
+
+    try:
+        sch = GainSchedule.from_atlas(args.schedule)
+        if args.xd_des_ramp is not None:
+            xd = ramp(args.xd_des_ramp)
+        else:
+            xd = np.array([float(s.xd_c_des)])
+        n = max(args.steps, len(xd) - 1)
+        xd = np.concatenate([xd, np.full(n + 1 - len(xd), xd[-1])])
+        sp = np.stack([xd, np.full(n + 1, float(s.l0_des))], 1)
+        sch.gains_at(*sp[0])  # a set-point outside the region: the error names it
+        if args.state is not None or args.start is not None:
+            x0, start = _state(args, p, s)
+            phi = args.phi_d
+        else:
+            x0, phi = sch.nearest_cycle(*sp[0])
+            start = "atlas_cycle"
+        sim, gains = simulate_scheduled(x0, p, sch, sp, phi_d0=phi, thresholds=t)
+    except ValueError as e:
+        raise CLIError(f"--schedule {args.schedule}: {e}") from None
+    from .schedule import GAINS
+
+    p0 = dataclasses.replace(p, **dict(zip(GAINS, gains[0], strict=True)))
+    s0 = Setpoints(*sp[0])
+    r = _Run(p0, s0, t, np.asarray(x0), start, sim)
+    r.schedule = {"atlas": args.schedule, "xd_c_des": sp[:, 0].tolist(),
+                  "l0_des": sp[:, 1].tolist(),
+                  "gains": [dict(zip(GAINS, map(float, g), strict=True)) for g in gains]}
+    return r
 
 
 def _events_json(sim):
@@ -206,6 +246,9 @@ def cmd_simulate(args):
     p, s, t, x0, start, sim = r.params, r.setpoints, r.thresholds, r.x0, r.start, r.sim
     traj = None
     if args.dense_dt is not None:
+        if r.schedule is not None:
+            raise CLIError("--dense-dt is not available with --schedule (the dense "
+                           "re-integration takes one set of gains)")
         if not args.dense_dt > 0:
             raise CLIError(f"--dense-dt must be > 0, got {args.dense_dt}")
         tr = dense_trajectory(sim, p, s, dt=args.dense_dt)
@@ -227,10 +270,18 @@ def cmd_simulate(args):
         "parameters": as_dict(p, s, t),
         "version": __version__,
     }
+    if r.schedule is not None:
+        out["schedule"] = r.schedule
     if args.json:
         print(dumps(out))
     else:
-        print(f"start {start}: {out['steps_completed']} of {args.steps} steps completed; "
+        if r.schedule is not None:
+            xd = r.schedule["xd_c_des"]
+            print(f"gains from {args.schedule} at each touchdown; xd_c_des from "
+                  f"{xd[0]:g} to {xd[-1]:g} (range {min(xd):g} to {max(xd):g}), l0_des "
+                  f"{r.schedule['l0_des'][0]:g}")
+        n_steps = len(np.asarray(sim.step_result))
+        print(f"start {start}: {out['steps_completed']} of {n_steps} steps completed; "
               f"result: {res.label} ({res.message}) at t = {out['t_end']:.4f} s")
         for e in out["events"]:
             x = e["state"]
@@ -379,6 +430,21 @@ def cmd_plot_sweep(args):
         fig = plot_sweep(ds, isel)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    fig.savefig(args.out, dpi=args.dpi)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_plot_atlas(args):
+    from .atlas import open_atlas
+    from .atlas_plot import plot_atlas, plot_gains
+
+    check_out(args.out, exts="image")
+    try:
+        ds = open_atlas(args.file)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    fig = plot_gains(ds) if args.what == "gains" else plot_atlas(ds)
     fig.savefig(args.out, dpi=args.dpi)
     print(f"wrote {args.out}")
     return 0
@@ -661,6 +727,14 @@ def build_parser() -> argparse.ArgumentParser:
     _start_opts(sp, 5)
     sp.add_argument("--dense-dt", type=float, default=None,
                     help="also return a dense trajectory sampled every DT seconds")
+    sp.add_argument("--schedule", default=None, metavar="ATLAS.nc",
+                    help="gains from an atlas (`ultmodel atlas`), interpolated at each "
+                         "touchdown's set-point; without --start/--state the run starts "
+                         "on the certified cycle nearest the first set-point")
+    sp.add_argument("--xd-des-ramp", default=None, metavar="START:STOP:N[,...]",
+                    help="with --schedule: xd_c_des per touchdown, legs of N linearly "
+                         "spaced values (e.g. 3.6:5.6:60,5.6:3.6:60); the run lasts "
+                         "max(--steps, values - 1) steps, holding the last value")
     sp.set_defaults(func=cmd_simulate)
 
     gp = sub.add_parser("gait", help="the paper's gait-cycle figure for this model")
@@ -844,6 +918,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="index of an extra axis to show (default 0)")
     ps.add_argument("--dpi", type=int, default=120)
     ps.set_defaults(func=cmd_plot_sweep)
+
+    pa = sub.add_parser("plot-atlas", help="figure of an atlas file (certified region, "
+                                           "robustness, cost, posture; or the gains)")
+    pa.add_argument("file", help="an atlas file written by `ultmodel atlas`")
+    pa.add_argument("--out", required=True, help="output image (.png, .pdf, .svg)")
+    pa.add_argument("--what", choices=("atlas", "gains"), default="atlas",
+                    help="atlas: max|lambda|, largest drop, cost of transport, mean "
+                         "inclination; gains: the certified gains (default atlas)")
+    pa.add_argument("--dpi", type=int, default=120)
+    pa.set_defaults(func=cmd_plot_atlas)
     return ap
 
 
@@ -852,7 +936,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "sweep":
         use_all_cpu_cores()
-    if args.cmd in ("gait", "animate", "plot-sweep", "figures"):
+    if args.cmd in ("gait", "animate", "plot-sweep", "plot-atlas", "figures"):
         import matplotlib
 
         matplotlib.use("Agg")  # files only; the library leaves the backend to the user

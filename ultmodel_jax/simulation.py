@@ -99,7 +99,12 @@ def default_phi_d(x0, params: Params, setpoints: Setpoints):
     return ctl.angle_of_attack(jnp.asarray(x0)[5], params, setpoints)
 
 
-def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps):
+def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_k=None):
+    """The run; `advance_k(hs, touchdowns so far, thresholds, opts)` replaces
+    `advance` with the models' values (`schedule`: values that change per step)."""
+    if advance_k is None:
+        def advance_k(hs, n_td, th, op):
+            return advance(hs, params, setpoints, th, op)
     hs = start_check(flight_start(x0, 0.0, phi_d0), params, thresholds)
     carry0 = (
         hs,
@@ -117,7 +122,7 @@ def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps):
 
     def body(carry):
         hs, n_td, td, lo, ap, nseg = carry
-        new, kind = advance(hs, params, setpoints, thresholds, opts)
+        new, kind = advance_k(hs, n_td, thresholds, opts)
         is_td = kind == KIND_TOUCHDOWN
         td = td.put(n_td, is_td, new.t, new.x, new.phi_d)
         step = n_td - 1
