@@ -262,3 +262,40 @@ def test_cli_simulate_with_a_schedule(small, capsys):
     assert code == 2 and "no such atlas file" in err
     code, _, err = run_cli(["simulate", "--xd-des-ramp", "4.8:5:3"], capsys)
     assert code == 2 and "needs --schedule" in err
+
+
+def test_figures_draw_an_atlas_and_plot_atlas_refuses_other_files(small, tmp_path, capsys):
+    from helpers import run_cli, strict_json
+
+    out, _ = small
+    figs = tmp_path / "figs"
+    code, so, err = run_cli(["figures", "--quick", "--only", "gait", "--out", str(figs),
+                             "--atlas", out, "--json"], capsys)
+    assert code == 0, err
+    rep = strict_json(so)
+    assert rep["atlas"]["certified"] == 2 and rep["atlas"]["cells"] == 2
+    for name in ("atlas.png", "atlas_gains.png"):
+        assert (figs / name).stat().st_size > 10_000
+    code, _, err = run_cli(["figures", "--quick", "--out", str(figs), "--preset",
+                            "paper"], capsys)
+    assert code == 2 and "no certified cycle" in err
+    code, so, _ = run_cli(["plot-atlas", out, "--out", str(tmp_path / "a.png")], capsys)
+    assert code == 0 and (tmp_path / "a.png").exists()
+    bad = tmp_path / "s.nc"
+    bad.write_text("x")
+    code, _, err = run_cli(["plot-atlas", str(bad), "--out", str(tmp_path / "b.png")],
+                           capsys)
+    assert code == 2 and "not a netCDF atlas" in err
+
+
+def test_cycle_speed_is_one_program_for_all_values():
+    from ultmodel_jax.cycles import TRACES
+    from ultmodel_jax.tuning import cycle_speed
+
+    pr = get("tuned_5.0_0.087")
+    v = [cycle_speed(np.asarray(pr.z), pr.params(), Setpoints(*pr.setpoint))]
+    n = TRACES["speed"]
+    v.append(cycle_speed(np.asarray(pr.z), pr.params(), Setpoints(4.9, 0.087)))
+    v.append(cycle_speed(np.asarray(pr.z) * 1.001, pr.params(), Setpoints(5.1, 0.09)))
+    assert TRACES["speed"] == n  # new values never retrace (nor leak compiled code)
+    assert len(set(v)) == 3 and all(np.isfinite(v))

@@ -372,19 +372,29 @@ def cmd_sweep(args):
         state, _ = _state(args, p, s)
     try:
         opts = sweep_solver_options(args.solver, args.rtol, args.atol)
+        schedule = None
+        if args.schedule is not None:
+            from .schedule import GainSchedule
+
+            try:
+                schedule = GainSchedule.from_atlas(args.schedule)
+            except ValueError as e:
+                raise CLIError(f"--schedule {args.schedule}: {e}") from None
         if os.path.exists(args.out) and not args.force:
-            _check_same_sweep(args.out, axes, p, s, t, args, state, opts)
+            _check_same_sweep(args.out, axes, p, s, t, args, state, opts, schedule)
         ds, st = steps_to_fall(axes, p, s, t, start=args.start or "upright", state=state,
                                phi_d0=args.phi_d, n_steps=args.steps, out=args.out,
                                lanes=args.lanes, chunk_per_device=args.chunk,
                                save_every=args.save_every,
                                progress=not args.no_progress and not args.json,
-                               opts=opts)
+                               opts=opts, schedule=schedule)
     except ValueError as e:
         raise CLIError(str(e)) from None
     sf = ds.steps_to_fall.values
     info = {"out": args.out, "cells": int(sf.size),
             "survivors": int((sf >= args.steps).sum()), "stats": st.as_dict()}
+    if "schedule_cells_outside" in ds.attrs:
+        info["cells_outside_schedule"] = int(ds.attrs["schedule_cells_outside"])
     if args.json:
         print(dumps(info))
     else:
@@ -399,13 +409,13 @@ def cmd_sweep(args):
     return 0
 
 
-def _check_same_sweep(out, axes, p, s, t, args, state, opts):
+def _check_same_sweep(out, axes, p, s, t, args, state, opts, schedule=None):
     """An existing `out` must be a finished sweep of the same configuration (then it is
     recomputed and rewritten) unless --force."""
     from .sweep import make_spec, open_sweep
 
     spec = make_spec(axes, p, s, t, start=args.start or "upright", state=state,
-                     n_steps=args.steps, opts=opts, phi_d0=args.phi_d)
+                     n_steps=args.steps, opts=opts, phi_d0=args.phi_d, schedule=schedule)
     try:
         old = open_sweep(out).attrs.get("config")
     except ValueError:
@@ -689,6 +699,27 @@ def cmd_figures(args):
         except (OSError, KeyError, json.JSONDecodeError) as e:
             raise CLIError(f"--tuned {args.tuned}: not a `ultmodel tune --json` output "
                            f"({e})") from None
+    if args.preset is not None:
+        if tuned is not None:
+            raise CLIError("give --tuned or --preset, not both")
+        from .presets import get
+
+        try:
+            pr = get(args.preset)
+        except ValueError as e:
+            raise CLIError(f"--preset: {e}") from None
+        if pr.setpoint is None:
+            raise CLIError(f"--preset {args.preset} has no certified cycle to add")
+        tuned = {"params": pr.params(), "setpoints": Setpoints(*pr.setpoint),
+                 "z": np.asarray(pr.z), "label": f"preset {pr.name}"}
+    ds = None
+    if args.atlas is not None:
+        from .atlas import open_atlas
+
+        try:
+            ds = open_atlas(args.atlas)
+        except ValueError as e:
+            raise CLIError(f"--atlas: {e}") from None
     only = None if args.only is None else [n.strip() for n in args.only.split(",")
                                            if n.strip()]
     try:
@@ -696,6 +727,15 @@ def cmd_figures(args):
                            log=(lambda m: None) if args.json else print)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    if ds is not None:
+        from .atlas_plot import plot_atlas, plot_gains
+
+        for name, fig in (("atlas.png", plot_atlas(ds)), ("atlas_gains.png",
+                                                          plot_gains(ds))):
+            fig.savefig(os.path.join(args.out, name), dpi=120)
+        rep["atlas"] = {"file": args.atlas, "figures": ["atlas.png", "atlas_gains.png"],
+                        "certified": int(ds["certified"].values.sum()),
+                        "cells": int(ds["certified"].size)}
     if args.json:
         print(dumps(rep))
     else:
@@ -764,6 +804,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="another axis (repeatable): any parameter, set-point, "
                          "threshold, a start offset d_<state> (e.g. d_y_c), or phi_d0")
     _preset_opt(sw)
+    sw.add_argument("--schedule", default=None, metavar="ATLAS.nc",
+                    help="each cell runs on the gains an atlas gives at its set-point "
+                         "(bilinear on certified cells); cells outside its certified "
+                         "region are not run")
     sw.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="fixed parameter values (repeatable)")
     _start_opts(sw, 100)
@@ -908,6 +952,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "sweep_stable, perturbation, poincare (default: all)")
     fg.add_argument("--tuned", default=None,
                     help="a `ultmodel tune --json` output to add as a tuned cycle")
+    fg.add_argument("--preset", default=None, metavar="NAME",
+                    help="add a gain preset's certified cycle as the tuned one (e.g. "
+                         "upright_5.0_0.087)")
+    fg.add_argument("--atlas", default=None, metavar="ATLAS.nc",
+                    help="also draw an atlas (atlas.png, atlas_gains.png)")
     fg.add_argument("--json", action="store_true", help="print the report as JSON")
     fg.set_defaults(func=cmd_figures)
 

@@ -139,6 +139,9 @@ class SweepSpec:
     phi_d0: float | None  # first swing's phi_d (None: the law at the start state)
     n_steps: int
     opts: SolverOptions
+    # a gain schedule: (atlas file, gains per cell (n_cells, 7) in schedule.GAINS
+    # order, NaN where the cell's set-point is outside the certified region)
+    schedule: tuple | None = None
 
     @property
     def shape(self):
@@ -158,7 +161,9 @@ class SweepSpec:
             "phi_d0": self.phi_d0,
             "n_steps": self.n_steps,
             "solver": self.opts.describe(),
-        }
+        } | ({} if self.schedule is None else {"schedule": {
+            "atlas": self.schedule[0], "gains_sha256": hashlib.sha256(
+                np.ascontiguousarray(self.schedule[1]).tobytes()).hexdigest()}})
 
     def key(self) -> str:
         text = json.dumps(self.config(), sort_keys=True)
@@ -169,7 +174,8 @@ class SweepSpec:
 
 
 def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright",
-              state=None, n_steps=100, opts=None, phi_d0=None) -> SweepSpec:
+              state=None, n_steps=100, opts=None, phi_d0=None,
+              schedule=None) -> SweepSpec:
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
@@ -207,8 +213,41 @@ def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright
         phi_d0 = float(phi_d0)
         if not np.isfinite(phi_d0):
             raise ValueError("phi_d0 must be finite")
-    return SweepSpec(tuple(parsed), params, setpoints, thresholds, start, state,
+    spec = SweepSpec(tuple(parsed), params, setpoints, thresholds, start, state,
                      phi_d0, int(n_steps), opts)
+    if schedule is not None:
+        spec = dataclasses.replace(spec, schedule=_schedule_gains(spec, schedule))
+    return spec
+
+
+def _schedule_gains(spec: SweepSpec, schedule) -> tuple:
+    """`(source, gains per cell)` of a `schedule.GainSchedule` at every cell's
+    set-point (NaN rows outside its certified region)."""
+    from .schedule import GAINS
+
+    swept = [n for n, _ in spec.axes if n in GAINS]
+    if swept:
+        raise ValueError(f"a gain schedule sets the gains; do not also sweep "
+                         f"{', '.join(swept)}")
+    idx = np.unravel_index(np.arange(spec.n_cells), spec.shape)
+    axes = {n: v[m] for (n, v), m in zip(spec.axes, idx, strict=True)}
+    xd = axes.get("xd_c_des", np.full(spec.n_cells, float(spec.setpoints.xd_c_des)))
+    l0 = axes.get("l0_des", np.full(spec.n_cells, float(spec.setpoints.l0_des)))
+    table = np.full((spec.n_cells, len(GAINS)), np.nan)
+    cache: dict = {}
+    for k, key in enumerate(zip(xd.tolist(), l0.tolist(), strict=True)):
+        if key not in cache:
+            try:
+                g = schedule.gains_at(*key)
+                cache[key] = [g[n] for n in GAINS]
+            except ValueError:
+                cache[key] = None
+        if cache[key] is not None:
+            table[k] = cache[key]
+    if np.isnan(table[:, 0]).all():
+        raise ValueError(f"no cell of the sweep lies in the certified region of the "
+                         f"schedule {schedule.source}")
+    return (schedule.source, table)
 
 
 def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
@@ -225,6 +264,12 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
         return dataclasses.replace(obj, **kw)
 
     p = build(spec.params, PARAM_NAMES)
+    if spec.schedule is not None:  # cells outside the region never run (any value)
+        from .schedule import GAINS
+
+        g = spec.schedule[1][flat_idx]
+        g = np.where(np.isnan(g), np.nanmax(spec.schedule[1], axis=0), g)
+        p = dataclasses.replace(p, **{n: g[:, i] for i, n in enumerate(GAINS)})
     s = build(spec.setpoints, SETPOINT_NAMES)
     th = build(spec.thresholds, THRESHOLD_NAMES)
     if spec.start == "upright":
@@ -288,6 +333,7 @@ def steps_to_fall(
     progress: bool = False,
     devices: Sequence | None = None,
     stop=None,
+    schedule=None,
 ):
     """Steps-to-fall map over the grid `axes` (`{name: values or "START:STOP:NUM"}`;
     names: any parameter, set-point or threshold, `d_<state>` start offsets, `phi_d0`).
@@ -298,9 +344,11 @@ def steps_to_fall(
     `lanes` per device (the compiled program depends on it, not on the grid).
     `opts`: the solver (default `DEFAULT_OPTS`: Dopri8, rtol 1e-9, atol 1e-10). `stop`:
     a `threading.Event` that interrupts the run like Ctrl-C (`SweepInterrupted`, what
-    finished is saved). Ctrl-C raises `SweepInterrupted` the same way."""
+    finished is saved). Ctrl-C raises `SweepInterrupted` the same way. `schedule`: a
+    `schedule.GainSchedule`; every cell runs on the gains it gives at the cell's
+    set-point, and cells outside its certified region are not run (`not_run`)."""
     spec = make_spec(axes, params, setpoints, thresholds, start, state, n_steps, opts,
-                     phi_d0)
+                     phi_d0, schedule)
     if not (isinstance(lanes, (int, np.integer)) and lanes >= 2):
         raise ValueError(f"lanes must be an int >= 2, got {lanes!r}")
     if chunk_per_device is not None and not (
@@ -343,6 +391,10 @@ def steps_to_fall(
     if parts is not None:
         stats.cells_resumed = prog.load_parts()
     saves0 = prog.saves
+    outside = np.zeros(spec.n_cells, bool)
+    if spec.schedule is not None:
+        outside = np.isnan(spec.schedule[1][:, 0])
+        prog.done |= outside  # no gains there: results stay NOT_RUN
     todo = np.flatnonzero(~prog.done)
     todo = todo[todo % nproc == pid]  # this process's cells
     show = progress and pid == 0
@@ -417,6 +469,9 @@ def steps_to_fall(
                            f"missing in {parts})")
 
     ds = to_dataset(spec, prog.results)
+    if spec.schedule is not None:
+        ds.attrs["schedule"] = spec.schedule[0]
+        ds.attrs["schedule_cells_outside"] = int(outside.sum())
     if out is not None and pid == 0:
         write_dataset(ds, out)
         shutil.rmtree(parts, ignore_errors=True)

@@ -234,12 +234,21 @@ def mean_speed(section, z, r, params, setpoints):
 
 def cycle_speed(z, params, setpoints, thresholds=None, opts=None, section="apex"):
     """The mean forward speed (m/s) of the cycle through the section point `z`: one
-    return of the map, then `mean_speed`."""
+    return of the map, then `mean_speed`. One compiled program per (section, options)
+    (`cycles._program`, `cycles.TRACES["speed"]`): run eagerly, the map's scan compiled
+    anew on every call, and a long run of calls (an atlas) ran out of memory for the
+    compiled code."""
+    from .cycles import _program
+
     thresholds = Thresholds() if thresholds is None else thresholds
     opts = SolverOptions() if opts is None else opts
-    z = jnp.asarray(z, jnp.float64)
-    r = return_map(section)(z, params, setpoints, thresholds, opts)
-    return float(mean_speed(section, z, r, params, setpoints))
+
+    def speed(zz, p, s, t):
+        r = return_map(section)(zz, p, s, t, opts)
+        return mean_speed(section, zz, r, p, s)
+
+    return float(_program("speed", (section, opts), speed,
+                          (jnp.asarray(z, jnp.float64), params, setpoints, thresholds)))
 
 
 class TuneAux(eqx.Module):
