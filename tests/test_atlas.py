@@ -14,6 +14,7 @@ from ultmodel_jax.dynamics import energy
 from ultmodel_jax.effort import _segment, cycle_effort
 from ultmodel_jax.params import Setpoints
 from ultmodel_jax.presets import get
+from ultmodel_jax.results import Result
 from ultmodel_jax.return_maps import apex_map
 from ultmodel_jax.solver import SolverOptions
 
@@ -299,3 +300,24 @@ def test_cycle_speed_is_one_program_for_all_values():
     v.append(cycle_speed(np.asarray(pr.z) * 1.001, pr.params(), Setpoints(5.1, 0.09)))
     assert TRACES["speed"] == n  # new values never retrace (nor leak compiled code)
     assert len(set(v)) == 3 and all(np.isfinite(v))
+
+
+def test_sweep_on_a_schedule_runs_each_cell_on_its_gains(small):
+    from ultmodel_jax.params import Params
+    from ultmodel_jax.schedule import GainSchedule
+    from ultmodel_jax.sweep import steps_to_fall
+
+    out, ds = small
+    sch = GainSchedule.from_atlas(out)
+    kw = dict(n_steps=12, lanes=4, chunk_per_device=4)
+    axes = {"xd_c_des": [4.8, 4.9, 5.0, 5.2], "l0_des": [0.087]}
+    got, _ = steps_to_fall(axes, schedule=sch, **kw)
+    res = got["result"].values[:, 0]
+    assert res[3] == Result.NOT_RUN and got.attrs["schedule_cells_outside"] == 1
+    for i, xd in enumerate((4.8, 4.9, 5.0)):
+        ref, _ = steps_to_fall({"xd_c_des": [xd], "l0_des": [0.087]},
+                               Params(**sch.gains_at(xd, 0.087)), **kw)
+        assert int(got["steps_to_fall"].values[i, 0]) == int(ref["steps_to_fall"][0, 0])
+        assert res[i] == int(ref["result"].values[0, 0])
+    with pytest.raises(ValueError, match="do not also sweep c"):
+        steps_to_fall({"xd_c_des": [4.8], "c": [1000.0, 2000.0]}, schedule=sch, **kw)
