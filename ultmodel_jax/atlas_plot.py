@@ -44,13 +44,23 @@ def plot_atlas(ds, panels=PANELS):
         ax.pcolormesh(ex, ey, np.ma.masked_where(cert, status).T, cmap=greys,
                       vmin=-0.5, vmax=len(STATUS) - 0.5, shading="flat")
         v = np.ma.masked_where(~cert | ~np.isfinite(ds[name].values), ds[name].values)
-        m = ax.pcolormesh(ex, ey, (v * scale).T, cmap=cmap, shading="flat")
+        kw = {}
+        if cmap == "coolwarm" and v.count():  # diverging: 0 (upright) in the middle
+            top = float(np.abs(v * scale).max())
+            kw = {"vmin": -top, "vmax": top}
+        m = ax.pcolormesh(ex, ey, (v * scale).T, cmap=cmap, shading="flat", **kw)
         fig.colorbar(m, ax=ax, shrink=0.85)
         for px, py, marker, colour in PAPER_POINTS.values():
             ax.plot(px, py, marker, color=colour, ms=8, mec="k")
         ax.set_title(label, fontsize=10)
         ax.set_xlabel("xd_c_des (m/s)")
     axes[0][0].set_ylabel("l0_des (m)")
+    from matplotlib.patches import Patch
+
+    shown = [c for c in sorted(STATUS) if c != 0 and (status == c).any()]
+    axes[0][0].legend(handles=[Patch(facecolor=greys(c), edgecolor="0.5",
+                                     label=STATUS[c]) for c in shown],
+                      loc="lower left", fontsize=7, framealpha=0.9)
     counts = {STATUS[c]: int((status == c).sum()) for c in sorted(STATUS)}
     fig.suptitle(f"certified stable gaits: {int(cert.sum())} of {cert.size} cells ("
                  + ", ".join(f"{k} {v}" for k, v in counts.items() if v and
