@@ -76,15 +76,16 @@ class AtlasSpec:
 
     xd_c_des: tuple
     l0_des: tuple
-    params: Params = Params()  # body (and the gains of the cells' starts)
-    thresholds: Thresholds = Thresholds()
+    # body (and the gains of the cells' starts); factories: no JAX array at import
+    params: Params = dataclasses.field(default_factory=Params)
+    thresholds: Thresholds = dataclasses.field(default_factory=Thresholds)
     gains: tuple = GAINS  # the gains tuned
     seeds: tuple = ()  # preset names (empty: every preset certified in the grid)
     posture: PostureBand | None = None  # certify the posture too (None: report only)
     max_tune: int = 60  # gradient steps per tuning run
     max_starts: int = 2  # neighbours tried per cell
     subdivisions: int = 3  # steps from a neighbour's set-point when one step fails
-    opts: SolverOptions = SolverOptions()
+    opts: SolverOptions = dataclasses.field(default_factory=SolverOptions)
 
     def __post_init__(self):
         from .tuning import check_gain_names

@@ -31,12 +31,14 @@ class Preset:
         return dataclasses.replace(base, **self.gains)
 
 
-_PAPER = Params()
+# Table I's gains from the field defaults: no array at import (a multi-process sweep
+# must initialise jax.distributed before any JAX backend exists)
+_PAPER = {f.name: float(f.default) for f in dataclasses.fields(Params)}
 PRESETS = {
     "paper": Preset(
         name="paper", setpoint=None,
-        gains={n: float(getattr(_PAPER, n)) for n in ("c", "b", "K", "phi0", "d_vpp",
-                                                      "delta", "b_leg")},
+        gains={n: _PAPER[n] for n in ("c", "b", "K", "phi0", "d_vpp", "delta",
+                                      "b_leg")},
         z=None,
         source="Table I of the paper (no stable gait of the consistent model; "
                "docs/model.md)"),
