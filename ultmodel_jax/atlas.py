@@ -639,23 +639,10 @@ def grid_gain(records, shape, name):
 
 def open_atlas(path: str):
     """Open a finished atlas file (refuses a partial or foreign one)."""
-    import xarray as xr
+    from .sweep_io import open_result
 
-    if not os.path.exists(path):
-        if os.path.isdir(path + ".parts"):
-            raise ValueError(f"{path} is not complete (partial results in {path}.parts); "
-                             "rerun the same atlas command to finish it")
-        raise ValueError(f"no such atlas file: {path}")
-    try:
-        ds = xr.open_dataset(path, engine="scipy").load()
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{path} is not a netCDF atlas written by `ultmodel atlas` "
-                         f"({type(e).__name__})") from None
-    if ds.attrs.get("title") != "ULT-model stable-gait atlas" or "certified" not in ds:
-        raise ValueError(f"{path} is not an atlas written by `ultmodel atlas`")
-    if int(ds.attrs.get("complete", 0)) != 1:
-        raise ValueError(f"{path} is a partial atlas")
-    return ds
+    return open_result(path, kind="atlas", command="atlas",
+                       title="ULT-model stable-gait atlas", variable="certified")
 
 
 __all__ = ["CODE", "STATUS", "AtlasInterrupted", "AtlasSpec", "atlas", "certify",

@@ -25,19 +25,17 @@ integrals in the state: the hip actuator's power `P` and its positive part.
 
 from __future__ import annotations
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from . import controller as ctl
 from . import dynamics as dyn
-from . import events as ev
 from .cycles import _program
 from .dynamics import IX
 from .params import Params, Setpoints
 from .results import Result
-from .return_maps import return_map
+from .return_maps import resolve_segment, return_map
 from .solver import SolverOptions, with_defaults
 
 N_NODES = 129  # samples per segment for the peaks
@@ -74,27 +72,15 @@ def hip_power(x, params: Params, setpoints: Setpoints, phi_d, stance):
 
 
 def _segment(x0, tau, phi_d, stance, params, setpoints, opts, n_nodes):
-    args = ev.segment_args(params, setpoints, phi_d, stance, jnp.asarray(False), None)
-
-    def f(s, y, a):
-        x = y[:10]
+    def rates(x):
         p = hip_power(x, params, setpoints, phi_d, stance)
-        return jnp.concatenate([tau * ctl.vector_field(s, x, a),
-                                tau * jnp.stack([p, jnp.maximum(p, 0.0)])])
+        return jnp.stack([p, jnp.maximum(p, 0.0)])
 
-    y0 = jnp.concatenate([x0, jnp.zeros(2)])
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(f), opts.solver, t0=0.0, t1=1.0, dt0=None, y0=y0, args=args,
-        saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, 1.0, n_nodes)),
-        stepsize_controller=diffrax.PIDController(rtol=opts.rtol, atol=opts.atol),
-        max_steps=opts.max_solver_steps, throw=False, adjoint=opts.adjoint)
-    ok = sol.result == diffrax.RESULTS.successful
-    ys = jnp.where(ok, sol.ys, jnp.nan)
-    xs = ys[:, :10]
+    xs, w = resolve_segment(x0, tau, phi_d, stance, params, setpoints, opts, n_nodes, rates)
     taus, _ = jax.vmap(lambda x: ctl.controls(x, params, setpoints, phi_d, stance))(xs)
     force = jax.vmap(lambda x: params.k * jnp.abs(params.l0 - dyn.leg_length(x, params)))(
         xs)
-    return xs, ys[-1, 10], ys[-1, 11], taus, force
+    return xs, w[0], w[1], taus, force
 
 
 def map_effort(z, params, setpoints, thresholds, section, opts, n_nodes=N_NODES):

@@ -29,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -40,7 +39,7 @@ from .cycles import _program
 from .dynamics import IX
 from .params import Params, Setpoints
 from .results import Result
-from .return_maps import MapResult, return_map
+from .return_maps import MapResult, resolve_segment, return_map
 from .solver import SolverOptions, with_defaults
 
 #: samples per segment (segment ends included)
@@ -75,21 +74,9 @@ class Posture(eqx.Module):
 
 def _samples(x0, tau, phi_d, stance, params, setpoints, opts, n_nodes):
     """`(states (n_nodes, 10), integral of theta)` of one segment."""
-    args = ev.segment_args(params, setpoints, phi_d, stance, jnp.asarray(False), None)
-
-    def f(s, y, a):
-        dx = ctl.vector_field(s, y[:-1], a)
-        return jnp.concatenate([tau * dx, tau * y[_TH][None]])
-
-    y0 = jnp.concatenate([x0, jnp.zeros(1)])
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(f), opts.solver, t0=0.0, t1=1.0, dt0=None, y0=y0, args=args,
-        saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, 1.0, n_nodes)),
-        stepsize_controller=diffrax.PIDController(rtol=opts.rtol, atol=opts.atol),
-        max_steps=opts.max_solver_steps, throw=False, adjoint=opts.adjoint)
-    ok = sol.result == diffrax.RESULTS.successful
-    ys = jnp.where(ok, sol.ys, jnp.nan)
-    return ys[:, :-1], ys[-1, -1]
+    xs, q = resolve_segment(x0, tau, phi_d, stance, params, setpoints, opts, n_nodes,
+                            lambda x: x[_TH][None])
+    return xs, q[0]
 
 
 def _extreme(theta, xs, seg, h, params, setpoints, log, sign):

@@ -17,11 +17,13 @@ Sections and coordinates:
 
 from __future__ import annotations
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from . import controller as ctl
+from . import events as ev
 from .hybrid import (
     KIND_APEX,
     HybridState,
@@ -63,6 +65,34 @@ class MapResult(eqx.Module):
     x_liftoff: jnp.ndarray  # (10,) state at the cycle's lift-off (its first one)
     phi_d_liftoff: jnp.ndarray  # rad, phi_d of the swing after that lift-off
     segments: SegmentLog  # the return's segments (posture integrals, figures)
+
+
+def resolve_segment(x0, tau, phi_d, stance, params: Params, setpoints: Setpoints, opts,
+                    n_nodes: int, rates):
+    """Solve one logged segment again from its start `x0` over its duration `tau`, in
+    the scaled time `s = (t - t0) / tau` in `[0, 1]`, with the integrals of
+    `rates(x) -> (m,)` along it in the state. No event is located again, so the result
+    is a smooth function of `x0`, `tau` and the parameters (exact under `jax.jacfwd`).
+
+    Returns `(xs, integrals)`: the states at `n_nodes` equally spaced times (ends
+    included), shape `(n_nodes, 10)`, and the `m` integrals over the segment; NaN
+    where the solve failed. Shared by `posture.map_posture` and `effort.map_effort`."""
+    args = ev.segment_args(params, setpoints, phi_d, stance, jnp.asarray(False), None)
+
+    def f(s, y, a):
+        x = y[:10]
+        return jnp.concatenate([tau * ctl.vector_field(s, x, a), tau * rates(x)])
+
+    m = jax.eval_shape(rates, x0).shape[0]
+    y0 = jnp.concatenate([x0, jnp.zeros(m, x0.dtype)])
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(f), opts.solver, t0=0.0, t1=1.0, dt0=None, y0=y0, args=args,
+        saveat=diffrax.SaveAt(ts=jnp.linspace(0.0, 1.0, n_nodes)),
+        stepsize_controller=diffrax.PIDController(rtol=opts.rtol, atol=opts.atol),
+        max_steps=opts.max_solver_steps, throw=False, adjoint=opts.adjoint)
+    ok = sol.result == diffrax.RESULTS.successful
+    ys = jnp.where(ok, sol.ys, jnp.nan)
+    return ys[:, :10], ys[-1, 10:]
 
 
 # ----------------------------------------------------------------- coordinates

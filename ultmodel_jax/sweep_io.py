@@ -83,24 +83,33 @@ def write_dataset(ds, out: str):
     os.replace(tmp, out)
 
 
-def open_sweep(path: str):
-    """Open a finished sweep file (refuses a partial one)."""
+def open_result(path: str, *, kind: str, command: str, title: str, variable: str):
+    """Open a finished result file written by `ultmodel <command>` (refuses a missing,
+    partial, unreadable or foreign one with a clear message). Shared by `open_sweep`
+    and `atlas.open_atlas`."""
     import xarray as xr
 
     if not os.path.exists(path):
         if os.path.isdir(path + ".parts"):
             raise ValueError(f"{path} is not complete (partial results in {path}.parts); "
-                             "rerun the same sweep command to finish it")
-        raise ValueError(f"no such sweep file: {path}")
+                             f"rerun the same {command} command to finish it")
+        raise ValueError(f"no such {kind} file: {path}")
     if os.path.isdir(path):
-        raise ValueError(f"{path} is a directory, not a sweep file")
+        raise ValueError(f"{path} is a directory, not a {kind} file")
     try:
         ds = xr.open_dataset(path, engine="scipy").load()
     except Exception as e:  # noqa: BLE001  (xarray/SciPy raise many kinds)
-        raise ValueError(f"{path} is not a netCDF sweep file written by `ultmodel sweep` "
-                         f"(unreadable: truncated, or another format; "
+        raise ValueError(f"{path} is not a netCDF {kind} file written by `ultmodel "
+                         f"{command}` (unreadable: truncated, or another format; "
                          f"{type(e).__name__})") from None
-    if int(ds.attrs.get("complete", 0)) != 1 or "steps_to_fall" not in ds:
-        raise ValueError(f"{path} is not a complete ultmodel sweep")
+    if ds.attrs.get("title") != title or variable not in ds:
+        raise ValueError(f"{path} is not a {kind} file written by `ultmodel {command}`")
+    if int(ds.attrs.get("complete", 0)) != 1:
+        raise ValueError(f"{path} is not a complete ultmodel {kind} (a partial file)")
     return ds
 
+
+def open_sweep(path: str):
+    """Open a finished sweep file (refuses a partial one)."""
+    return open_result(path, kind="sweep", command="sweep",
+                       title="ULT-model steps-to-fall map", variable="steps_to_fall")
