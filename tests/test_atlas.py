@@ -21,7 +21,9 @@ from ultmodel_jax.solver import SolverOptions
 SEED = "tuned_5.0_0.087"
 # two cells that Newton reaches from the seed without tuning (no tuning program to
 # compile in the suite): the seed's cell (5.0, 0.087) and its neighbour 4.8
-SPEC = dict(xd_c_des=(4.8, 5.0), l0_des=(0.087,), seeds=(SEED,))
+# the basin: the box's 8 corners on 4 lanes (the sweep tests' programs)
+SPEC = dict(xd_c_des=(4.8, 5.0), l0_des=(0.087,), seeds=(SEED,), basin_points=2,
+            basin_lanes=4)
 
 
 def test_waves_count_grid_steps_from_the_seeds():
@@ -76,7 +78,8 @@ def test_small_atlas_certifies_both_cells_with_the_schema(small):
     assert ds2["status"].attrs["flag_meanings"].split()[0] == "certified"
     for v in ("certified", "status", "z", "multipliers_re", "multipliers_im",
               "max_abs_multiplier", "mean_speed", "period", "step_length",
-              "perturbed_steps", "max_drop", "peak_leg_force", "peak_hip_torque",
+              "perturbed_steps", "max_drop", "basin_fraction", "peak_leg_force",
+              "peak_hip_torque",
               "impact_loss", "hip_work", "cost_of_transport", "mean_theta", "min_theta",
               "max_theta", *(f"gain_{n}" for n in A.GAINS)):
         assert v in ds2, v
@@ -85,6 +88,8 @@ def test_small_atlas_certifies_both_cells_with_the_schema(small):
     assert (ds2["max_abs_multiplier"].values <= 0.9).all()
     assert (np.abs(ds2["speed_error"].values) <= 0.02).all()
     assert (ds2["max_drop"].values >= 0.075).all()
+    assert ((ds2["basin_fraction"].values >= 0) & (ds2["basin_fraction"].values <= 1)).all()
+    assert ds2.attrs["basin_box"].startswith("2**3 = 8 starts from the cycle's apex")
 
 
 def test_certified_cell_agrees_with_the_independent_scipy_model(small):
@@ -110,12 +115,52 @@ def test_certified_cell_agrees_with_the_independent_scipy_model(small):
 
 def test_a_cell_alone_equals_the_cell_in_the_atlas(small):
     _, ds = small
-    alone = A.atlas(A.AtlasSpec(xd_c_des=(5.0,), l0_des=(0.087,), seeds=(SEED,)))
+    alone = A.atlas(A.AtlasSpec(xd_c_des=(5.0,), l0_des=(0.087,), seeds=(SEED,),
+                                basin_points=2, basin_lanes=4))
     a, b = alone.isel(xd_c_des=0, l0_des=0), ds.isel(xd_c_des=1, l0_des=0)
     for n in A.GAINS:
         np.testing.assert_allclose(float(a[f"gain_{n}"]), float(b[f"gain_{n}"]),
                                    rtol=1e-8)
     np.testing.assert_allclose(a["z"].values, b["z"].values, atol=1e-8)
+    # the basin, computed for both cells in one run, is the cell's own
+    assert float(a["basin_fraction"]) == float(b["basin_fraction"])
+
+
+def test_basin_fraction_is_the_sweep_over_its_box_and_each_start_is_simulate():
+    from ultmodel_jax.params import Params
+    from ultmodel_jax.perturbation import (
+        basin_fraction,
+        basin_fractions,
+        basin_offsets,
+        basin_starts,
+    )
+    from ultmodel_jax.return_maps import apex_to_state
+    from ultmodel_jax.simulation import simulate
+    from ultmodel_jax.sweep import DEFAULT_OPTS, steps_to_fall
+
+    pr = get(SEED)
+    p, s, z = Params.preset(SEED), Setpoints(*pr.setpoint), np.asarray(pr.z)
+    x, phi = apex_to_state(z)
+    offs = basin_offsets(z, 2)  # the box's 8 corners
+    assert [list(v) for v in offs.values()] == [
+        [-0.1 * z[0], 0.1 * z[0]], [-0.1 * z[4], 0.1 * z[4]], [-0.5, 0.5]]
+    ds, _ = steps_to_fall(offs, p, s, state=np.asarray(x), phi_d0=float(phi),
+                          n_steps=100, lanes=4)
+    frac = basin_fraction(z, p, s, points=2, lanes=4)
+    assert frac == np.mean(ds["steps_to_fall"].values >= 100)
+    x0, phi0 = basin_starts(z, 2)
+    steps = [int(simulate(x0[k], p, s, n_steps=100, phi_d0=phi0,
+                          opts=DEFAULT_OPTS).steps_completed) for k in range(len(x0))]
+    assert steps == ds["steps_to_fall"].values.ravel().tolist()
+    assert 0 < frac < 1  # the corners are a real test: some survive, some fall
+    # two cycles in one run: each its own fraction
+    other = "tuned_4.6_0.091"
+    both = basin_fractions([(z, p, s), (np.asarray(get(other).z), Params.preset(other),
+                                        Setpoints(*get(other).setpoint))],
+                           points=2, lanes=4)
+    assert both[0] == frac and both[1] == basin_fraction(
+        np.asarray(get(other).z), Params.preset(other), Setpoints(*get(other).setpoint),
+        points=2, lanes=4)
 
 
 def test_resume_after_an_interruption_gives_the_same_file(small, tmp_path):
@@ -165,7 +210,9 @@ def test_cli_atlas_json_and_errors(small, tmp_path, capsys):
 
     out = str(tmp_path / "c.nc")
     code, so, _ = run_cli(["atlas", "--xd-des", "4.8,5.0", "--l0-des", "0.087",
-                           "--seed", SEED, "--out", out, "--json"], capsys)
+                           "--seed", SEED, "--basin-points", "2", "--basin-lanes", "4",
+                           "--out", out, "--json"],
+                          capsys)
     assert code == 0
     d = strict_json(so)
     assert d["certified"] == 2 and d["status"]["certified"] == 2
@@ -243,6 +290,36 @@ def test_scheduled_run_at_a_fixed_node_is_the_plain_run_and_a_ramp_survives(smal
     k = 3
     law = gains[k][3] + gains[k][2] * (up_down[k, 0] - td[k, 5])
     np.testing.assert_allclose(float(sim.touchdown.phi_d[k]), law, rtol=1e-13)
+    # the dense re-integration (animate, --dense-dt) with each entry's gains ends every
+    # phase at the run's next event; with the first entry's gains throughout it does
+    # not. (Both cells of this atlas have the seed's gains; a schedule whose node at
+    # 5.0 m/s has c 5 % higher makes the entries differ.)
+    import dataclasses
+
+    from ultmodel_jax.schedule import GAINS
+    from ultmodel_jax.simulation import dense_trajectory, phases
+
+    g2 = sch.gains.copy()
+    g2[1, 0, GAINS.index("c")] *= 1.05
+    sim, gains = simulate_scheduled(x0, Params(), dataclasses.replace(sch, gains=g2),
+                                    up_down, phi_d0=phi)
+    assert len(phases(sim)) >= 8 and np.ptp(gains[:, GAINS.index("c")]) > 0
+    per_step = [(Params(**dict(zip(GAINS, g, strict=True))), Setpoints(*sp_k))
+                for g, sp_k in zip(gains, up_down, strict=True)]
+
+    def phase_end_error(tr):
+        ph = phases(sim)
+        err = 0.0
+        for (_, t1, _, _, st), nxt in zip(ph[:-1], ph[1:], strict=True):
+            at = np.flatnonzero((tr.stance == st)  # the phase's last sample
+                                & np.isclose(tr.t, t1, rtol=0, atol=1e-12))[-1]
+            keep = [0, 1, 2, 3, 4, 5, 6, 9]  # the reset zeroes the foot's velocity
+            err = max(err, float(np.max(np.abs(tr.state[at, keep] - nxt[2][keep]))))
+        return err
+
+    good = dense_trajectory(sim, dt=2e-3, per_step=per_step)
+    wrong = dense_trajectory(sim, *per_step[0], dt=2e-3)
+    assert phase_end_error(good) < 1e-7 < 1e-4 < phase_end_error(wrong)
 
 
 def test_cli_simulate_with_a_schedule(small, capsys):
@@ -256,6 +333,10 @@ def test_cli_simulate_with_a_schedule(small, capsys):
     assert d["start"] == "atlas_cycle" and d["steps_completed"] == 5
     np.testing.assert_allclose(d["schedule"]["xd_c_des"], [4.8, 4.9, 5.0, 4.9, 4.8, 4.8],
                                rtol=1e-15)
+    code, so, _ = run_cli(["simulate", "--schedule", out, "--xd-des-ramp", "4.8:5.0:3",
+                           "--l0-des", "0.087", "--steps", "2", "--dense-dt", "0.01",
+                           "--json"], capsys)
+    assert code == 0 and len(strict_json(so)["trajectory"]["t"]) > 50
     code, _, err = run_cli(["simulate", "--schedule", out, "--xd-des", "5.5",
                             "--l0-des", "0.087"], capsys)
     assert code == 2 and "xd_c_des=5.5 is outside the atlas grid" in err

@@ -25,7 +25,9 @@ set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
    simulation, and, when asked, the posture inside the band.
 
 Each certified cell also carries its robustness (`perturbed_steps`, `max_drop`: the
-largest apex-height drop survived for 100 steps, by bisection up to 20 %) and effort
+largest apex-height drop survived for 100 steps, by bisection up to 20 %;
+`basin_fraction`: the fraction of the basin box of `perturbation.basin_fraction` that
+survives 100 steps, on the sweep engine) and effort
 (`effort.Effort`). Progress: one JSON record per finished cell in `OUT.parts/`
 (atomic writes); the same command resumes; the netCDF file is written atomically at
 the end (docs/atlas.md).
@@ -42,6 +44,7 @@ import sys
 import numpy as np
 
 from .params import Params, Setpoints, Thresholds, as_dict, validate
+from .perturbation import BASIN_BOX, BASIN_POINTS
 from .posture import PostureBand
 from .return_maps import SECTIONS
 from .solver import SolverOptions
@@ -85,6 +88,9 @@ class AtlasSpec:
     max_tune: int = 60  # gradient steps per tuning run
     max_starts: int = 2  # neighbours tried per cell
     subdivisions: int = 3  # steps from a neighbour's set-point when one step fails
+    basin_points: int = BASIN_POINTS  # per axis of the basin box (perturbation.BASIN_BOX)
+    basin_lanes: int = 512  # sweep-engine lanes per device for the basin (the sweeps'
+    # default: their programs; the results do not depend on it)
     opts: SolverOptions = dataclasses.field(default_factory=SolverOptions)
 
     def __post_init__(self):
@@ -117,10 +123,12 @@ class AtlasSpec:
         if not self.seeds:
             object.__setattr__(self, "seeds", tuple(
                 n for n, p in PRESETS.items() if p.setpoint is not None))
-        for name in ("max_tune", "max_starts", "subdivisions"):
+        for name in ("max_tune", "max_starts", "subdivisions", "basin_lanes"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if not (isinstance(self.basin_points, int) and self.basin_points >= 2):
+            raise ValueError(f"basin_points must be an int >= 2, got {self.basin_points!r}")
         validate(self.params, Setpoints(), self.thresholds)
 
     @property
@@ -136,7 +144,8 @@ class AtlasSpec:
                 "posture": None if self.posture is None else dataclasses.asdict(
                     self.posture),
                 "max_tune": self.max_tune, "max_starts": self.max_starts,
-                "subdivisions": self.subdivisions, "opts": self.opts.describe()}
+                "subdivisions": self.subdivisions, "basin_points": self.basin_points,
+                "opts": self.opts.describe()}
 
 
 # ---------------------------------------------------------------- one cell
@@ -179,7 +188,8 @@ def certify(params: Params, setpoints: Setpoints, thresholds: Thresholds | None 
     """Verify a gait from scratch: Newton from `z0` with these gains, then the checks
     of the module docstring. Returns the cell's record (JSON-ready): `status`
     (a `STATUS` label), the cycle and, where certified and `robustness`, its robustness
-    and effort."""
+    (`max_drop`; `basin_fraction` is computed for all certified cells of an atlas
+    together, `perturbation.basin_fractions`) and effort."""
     from .cycles import CycleResult, find_limit_cycle
     from .effort import cycle_effort
     from .tuning import cycle_speed
@@ -227,6 +237,29 @@ def _objective(band, robustness=False):
     if band is None:
         return Objective(stability=1.0, speed=1.0, **kw)
     return Objective(stability=1.0, speed=1.0, posture=1.0, posture_band=band, **kw)
+
+
+def fill_basin(spec: AtlasSpec, records: dict, log=None) -> dict:
+    """`basin_fraction` for every certified record that lacks it, all in one run of
+    the sweep engine (`perturbation.basin_fractions`); returns the records, updated."""
+    from .perturbation import basin_fractions
+
+    keys = [k for k, r in sorted(records.items())
+            if r["status"] == "certified" and "basin_fraction" not in r]
+    if not keys:
+        return records
+    if log is not None:
+        log(f"basin: {len(keys)} certified cells, {spec.basin_points}**3 starts each, "
+            f"{N_STEPS} steps, one run of the sweep engine")
+    cycles = [(np.asarray(records[k]["z"], float),
+               _params(spec.params, records[k]["gains"]),
+               Setpoints(spec.xd_c_des[k[0]], spec.l0_des[k[1]])) for k in keys]
+    fr = basin_fractions(cycles, spec.thresholds, points=spec.basin_points,
+                         n_steps=N_STEPS, lanes=spec.basin_lanes)
+    out = dict(records)
+    for k, f in zip(keys, fr, strict=True):
+        out[k] = dict(records[k], basin_fraction=float(f))
+    return out
 
 
 def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
@@ -476,6 +509,11 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
                 break
             records.update(new)
             tick(q)
+        if progress:
+            n_c = sum(r["status"] == "certified" for r in records.values())
+            print(f"atlas: basin of the {n_c} certified cells on the sweep engine ...",
+                  file=sys.stderr, flush=True)
+        records = fill_basin(spec, records, log)
     except KeyboardInterrupt:
         raise AtlasInterrupted(len(saved), n_total, parts) from None
     finally:
@@ -526,6 +564,8 @@ _FLOATS = {
     "max_theta": ("largest trunk inclination over the period", "rad"),
     "max_drop": (f"largest relative apex-height drop survived for {N_STEPS} steps "
                  f"(bisection, up to {MAX_DROP})", "1"),
+    "basin_fraction": ("fraction of the basin box's starts that survive "
+                       f"{N_STEPS} steps (attribute basin_box)", "1"),
     "peak_leg_force": ("largest leg spring force in stance", "N"),
     "peak_hip_torque": ("largest |hip torque| over the period", "N m"),
     "impact_loss": ("foot kinetic energy lost at touchdown, per step", "J"),
@@ -613,7 +653,8 @@ def to_dataset(spec: AtlasSpec, records: dict):
                            f"|speed_error| <= {SPEED_TOL}, {N_STEPS} steps from the apex "
                            f"lowered by {FRACTION}"
                            + ("" if spec.posture is None else ", posture in band")),
-        "status_codes": json.dumps({STATUS[c]: c for c in codes})}
+        "status_codes": json.dumps({STATUS[c]: c for c in codes}),
+        "basin_box": basin_box_text(spec.basin_points)}
     pd = as_dict(spec.params, Setpoints(), spec.thresholds)
     for k, v in pd.items():
         if k not in ("xd_c_des", "l0_des") and k not in GAINS:
@@ -627,6 +668,16 @@ def to_dataset(spec: AtlasSpec, records: dict):
         attrs[f"version_{k}"] = v
     ds.attrs.update(attrs)
     return ds
+
+
+def basin_box_text(points: int) -> str:
+    """The basin box in words (the atlas file's attribute `basin_box`)."""
+    parts = [f"{n} x (1 + a), a in [-{h:g}, {h:g}]" if how == "relative" else
+             f"{n} + a, a in [-{h:g}, {h:g}]" for n, (how, h) in BASIN_BOX.items()]
+    n = len(BASIN_BOX)
+    return (f"{points}**{n} = {points**n} starts from the cycle's apex: " + "; ".join(parts)
+            + f" ({points} equally spaced values each, ends included); "
+            "the rest at the cycle's values; sweep engine, Dopri8 rtol 1e-9 atol 1e-10")
 
 
 def grid_gain(records, shape, name):
@@ -646,5 +697,5 @@ def open_atlas(path: str):
 
 
 __all__ = ["CODE", "STATUS", "AtlasInterrupted", "AtlasSpec", "atlas", "certify",
-           "max_drop", "open_atlas", "seed_cells", "to_dataset", "waves"]
+           "fill_basin", "max_drop", "open_atlas", "seed_cells", "to_dataset", "waves"]
 

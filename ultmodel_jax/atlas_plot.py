@@ -14,6 +14,7 @@ from .sweep_plot import PAPER_POINTS
 PANELS = (
     ("max_abs_multiplier", "max |lambda|", 1.0, "viridis"),
     ("max_drop", "largest apex drop survived (100 steps)", 1.0, "viridis"),
+    ("basin_fraction", "basin fraction (100 steps)", 1.0, "viridis"),
     ("cost_of_transport", "cost of transport (hip, positive work)", 1.0, "magma"),
     ("mean_theta", "mean trunk inclination (deg)", 180 / math.pi, "coolwarm"),
 )
@@ -36,6 +37,7 @@ def plot_atlas(ds, panels=PANELS):
     ex, ey = _edges(x), _edges(y)
     cert = ds["certified"].values.astype(bool)
     status = ds["status"].values
+    panels = [p for p in panels if p[0] in ds]  # (files made before a variable)
     n = len(panels)
     fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.4), squeeze=False)
     greys = ListedColormap(["#f0f0f0", "#d9d9d9", "#bdbdbd", "#969696", "#737373",

@@ -108,6 +108,17 @@ def _preset_opt(p: argparse.ArgumentParser):
                         + ", ".join(PRESETS) + " (docs/presets.md)")
 
 
+def _schedule_opts(sp):
+    sp.add_argument("--schedule", default=None, metavar="ATLAS.nc",
+                    help="gains from an atlas (`ultmodel atlas`), interpolated at each "
+                         "touchdown's set-point; without --start/--state the run starts "
+                         "on the certified cycle nearest the first set-point")
+    sp.add_argument("--xd-des-ramp", default=None, metavar="START:STOP:N[,...]",
+                    help="with --schedule: xd_c_des per touchdown, legs of N linearly "
+                         "spaced values (e.g. 3.6:5.6:60,5.6:3.6:60); the run lasts "
+                         "max(--steps, values - 1) steps, holding the last value")
+
+
 def _start_opts(p: argparse.ArgumentParser, default_steps: int):
     g = p.add_mutually_exclusive_group()
     g.add_argument("--start", choices=START_NAMES, default=None,
@@ -232,6 +243,15 @@ def _run_scheduled(args, p, s, t) -> _Run:
     return r
 
 
+def _per_step(r: _Run):
+    """A scheduled run's `(Params, Setpoints)` per touchdown (None otherwise)."""
+    if r.schedule is None:
+        return None
+    return [(dataclasses.replace(r.params, **g), Setpoints(xd, l0))
+            for g, xd, l0 in zip(r.schedule["gains"], r.schedule["xd_c_des"],
+                                 r.schedule["l0_des"], strict=True)]
+
+
 def _events_json(sim):
     from .simulation import event_list
 
@@ -246,12 +266,9 @@ def cmd_simulate(args):
     p, s, t, x0, start, sim = r.params, r.setpoints, r.thresholds, r.x0, r.start, r.sim
     traj = None
     if args.dense_dt is not None:
-        if r.schedule is not None:
-            raise CLIError("--dense-dt is not available with --schedule (the dense "
-                           "re-integration takes one set of gains)")
         if not args.dense_dt > 0:
             raise CLIError(f"--dense-dt must be > 0, got {args.dense_dt}")
-        tr = dense_trajectory(sim, p, s, dt=args.dense_dt)
+        tr = dense_trajectory(sim, p, s, dt=args.dense_dt, per_step=_per_step(r))
         traj = {"t": tr.t.tolist(), "state": tr.state.tolist(),
                 "phase": ["stance" if a else "flight" for a in tr.stance]}
     res = Result(int(sim.result))
@@ -321,7 +338,7 @@ def cmd_animate(args):
     check_out(args.out, exts=(".gif", ".mp4"))
     r = _run(args)
     p, s, sim = r.params, r.setpoints, r.sim
-    tr = dense_trajectory(sim, p, s, dt=1e-3)
+    tr = dense_trajectory(sim, p, s, dt=1e-3, per_step=_per_step(r))
     try:
         n = animate(tr, p, args.out, fps=args.fps, speed=args.speed)
     except ValueError as e:
@@ -585,7 +602,8 @@ def cmd_atlas(args):
                          gains=tuple(g.strip() for g in args.gains.split(",")
                                      if g.strip()),
                          seeds=tuple(args.seed), posture=band, max_tune=args.max_tune,
-                         max_starts=args.max_starts)
+                         max_starts=args.max_starts, basin_points=args.basin_points,
+                         basin_lanes=args.basin_lanes)
         t0 = time.perf_counter()
         log = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
         ds = atlas(spec, args.out, progress=not (args.no_progress or args.json), log=log,
@@ -767,14 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     _start_opts(sp, 5)
     sp.add_argument("--dense-dt", type=float, default=None,
                     help="also return a dense trajectory sampled every DT seconds")
-    sp.add_argument("--schedule", default=None, metavar="ATLAS.nc",
-                    help="gains from an atlas (`ultmodel atlas`), interpolated at each "
-                         "touchdown's set-point; without --start/--state the run starts "
-                         "on the certified cycle nearest the first set-point")
-    sp.add_argument("--xd-des-ramp", default=None, metavar="START:STOP:N[,...]",
-                    help="with --schedule: xd_c_des per touchdown, legs of N linearly "
-                         "spaced values (e.g. 3.6:5.6:60,5.6:3.6:60); the run lasts "
-                         "max(--steps, values - 1) steps, holding the last value")
+    _schedule_opts(sp)
     sp.set_defaults(func=cmd_simulate)
 
     gp = sub.add_parser("gait", help="the paper's gait-cycle figure for this model")
@@ -793,6 +804,7 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--out", required=True, help="output .gif (or .mp4 with ffmpeg)")
     an.add_argument("--fps", type=int, default=25)
     an.add_argument("--speed", type=float, default=0.25, help="playback speed factor")
+    _schedule_opts(an)
     an.set_defaults(func=cmd_animate)
 
     sw = sub.add_parser("sweep", help="steps-to-fall map over a grid (main job)")
@@ -863,6 +875,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="gradient steps per tuning run (default 60)")
     at.add_argument("--max-starts", type=int, default=2,
                     help="certified neighbours tried per cell (default 2)")
+    at.add_argument("--basin-points", type=int, default=5,
+                    help="values per axis of the basin box (default 5: 125 starts per "
+                         "certified cell; docs/atlas.md)")
+    at.add_argument("--basin-lanes", type=int, default=512,
+                    help="sweep-engine lanes per device for the basin run (default 512, "
+                         "the sweep's; results do not depend on it)")
     at.add_argument("--out", default="atlas.nc",
                     help="output netCDF (default atlas.nc); progress in OUT.parts, the "
                          "same command resumes")

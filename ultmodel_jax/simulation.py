@@ -271,9 +271,14 @@ def _dense_phases(t0s, t1s, x0s, phis, stances, params, setpoints, opts, n):
 
 def dense_trajectory(sim: Simulation, params: Params | None = None,
                      setpoints: Setpoints | None = None, *, dt: float = 1e-3,
-                     opts: SolverOptions | None = None) -> Trajectory:
+                     opts: SolverOptions | None = None, per_step=None) -> Trajectory:
     """Re-integrate every phase of `sim` between its recorded events and sample it
-    about every `dt` seconds (each phase's end points included)."""
+    about every `dt` seconds (each phase's end points included).
+
+    `per_step`: for a run whose parameters change at touchdowns (a gain schedule,
+    `schedule.simulate_scheduled`), the list of `(Params, Setpoints)` per entry: entry
+    `k` applies from touchdown `k` to touchdown `k + 1`, entry 0 also to the first
+    flight (`params`, `setpoints` are then not used)."""
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     opts = SolverOptions() if opts is None else opts
@@ -287,13 +292,30 @@ def dense_trajectory(sim: Simulation, params: Params | None = None,
     longest = max(p[1] - p[0] for p in ph)
     n = int(np.ceil(longest / dt)) + 1
     n = int(2 ** np.ceil(np.log2(max(n, 2))))  # few distinct shapes -> few compiles
-    t0s = jnp.asarray([p[0] for p in ph])
-    t1s = jnp.asarray([p[1] for p in ph])
-    x0s = jnp.asarray(np.stack([p[2] for p in ph]))
-    phis = jnp.asarray([p[3] for p in ph])
-    stances = jnp.asarray([p[4] for p in ph])
-    ts, ys, taus, xis = _dense_phases(t0s, t1s, x0s, phis, stances, params, setpoints,
-                                      opts, n)
+    if per_step is None:
+        groups = [(list(range(len(ph))), params, setpoints)]
+    else:
+        entry, k = [], 0  # the schedule entry of each phase: touchdowns before it
+        for p in ph:
+            if p[4]:
+                k += 1
+            entry.append(max(k - 1, 0))
+        if max(entry) >= len(per_step):
+            raise ValueError(f"per_step has {len(per_step)} entries, the run needs "
+                             f"{max(entry) + 1}")
+        groups = [([j for j, e in enumerate(entry) if e == g], *per_step[g])
+                  for g in sorted(set(entry))]
+    parts = [None] * len(ph)
+    for idx, pp, ss in groups:
+        out = _dense_phases(jnp.asarray([ph[j][0] for j in idx]),
+                            jnp.asarray([ph[j][1] for j in idx]),
+                            jnp.asarray(np.stack([ph[j][2] for j in idx])),
+                            jnp.asarray([ph[j][3] for j in idx]),
+                            jnp.asarray([ph[j][4] for j in idx]), pp, ss, opts, n)
+        for r, j in enumerate(idx):
+            parts[j] = [np.asarray(a[r]) for a in out]
+    ts, ys, taus, xis = (np.stack([parts[j][q] for j in range(len(ph))])
+                         for q in range(4))
     keep = []
     for j, p in enumerate(ph):
         m = max(2, int(np.ceil((p[1] - p[0]) / dt)) + 1)

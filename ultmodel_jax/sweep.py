@@ -315,6 +315,64 @@ class SweepInterrupted(KeyboardInterrupt):
         self.saved, self.total, self.parts = saved, total, parts
 
 
+def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0, phi_d0,
+               *, n_steps: int = 100, opts: SolverOptions | None = None,
+               lanes: int = DEFAULT_LANES) -> tuple[dict, SweepStats]:
+    """Run a list of starts (not a grid) on the sweep engine: row `i` is the start
+    `x0[i]` (shape `(N, 10)`, flight) with first-swing `phi_d0[i]`, on the parameters,
+    set-points and thresholds whose leaves are numbers (shared) or arrays of shape
+    `(N,)` (row `i`'s). The programs are the sweeps' (the same cache; no compilation
+    for another `N` or other values). Returns `({field: numpy array (N, ...)} of
+    `RESULT_FIELDS`, SweepStats)`; `steps` is the steps completed before a fall."""
+    x0 = np.asarray(x0, np.float64)
+    if x0.ndim != 2 or x0.shape[1] != 10 or x0.shape[0] == 0:
+        raise ValueError(f"x0 must have shape (N, 10) with N >= 1, got {x0.shape}")
+    n = x0.shape[0]
+    phi = np.broadcast_to(np.asarray(phi_d0, np.float64), (n,))
+    if not (isinstance(n_steps, (int, np.integer)) and n_steps >= 1):
+        raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
+
+    def rows(obj, names):
+        kw = {}
+        for f in names:
+            v = np.asarray(getattr(obj, f), np.float64)
+            if v.ndim and v.shape != (n,):
+                raise ValueError(f"{f} must be a number or have shape ({n},), got "
+                                 f"{v.shape}")
+            kw[f] = np.broadcast_to(v, (n,))
+        return dataclasses.replace(obj, **kw)
+
+    p = rows(params, PARAM_NAMES)
+    s = rows(setpoints, SETPOINT_NAMES)
+    th = rows(thresholds, THRESHOLD_NAMES)
+
+    def take(obj, idx):
+        return jax.tree_util.tree_map(lambda v: np.asarray(v)[idx], obj)
+
+    def build(idx):
+        return _cells(take(p, idx), take(s, idx), take(th, idx), x0[idx],
+                      np.zeros((len(idx), 10)), phi[idx], upright=False, law=False)
+
+    runner = PoolRunner(DEFAULT_OPTS if opts is None else opts, int(lanes))
+    stats = SweepStats(devices=runner.nd, processes=1)
+    out = {}
+    lock = threading.Lock()
+
+    def report(ids, res):
+        with lock:
+            for k, v in res.items():
+                if k not in out:
+                    out[k] = np.zeros((n,) + v.shape[1:], v.dtype)
+                out[k][ids] = v
+
+    t = time.perf_counter()
+    runner.drive(build, np.arange(n), int(n_steps), report, stats)
+    stats.run_s = time.perf_counter() - t - stats.jit_s
+    stats.cells = n
+    stats.hops = int(out["steps"].sum() + (out["result"] != Result.COMPLETED).sum())
+    return out, stats
+
+
 def steps_to_fall(
     axes,
     params: Params | None = None,
