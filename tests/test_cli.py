@@ -200,3 +200,18 @@ def test_fixed_point_without_a_cycle_says_so(monkeypatch, capsys):
 def test_unknown_output_format_is_an_error_before_any_work(cmd, words, capsys):
     code, _, err = run_cli(cmd, capsys)
     assert code == 2 and words in err and "Traceback" not in err
+
+
+def test_a_range_that_starts_with_a_minus_sign_is_a_value_not_an_option():
+    from ultmodel_jax.cli import _join_ranges, build_parser
+
+    argv = ["atlas", "--posture", "0:0.26", "--posture-range", "-0.2967:0.5236",
+            "--xd-des", "5"]
+    args = build_parser().parse_args(_join_ranges(argv))
+    assert args.posture_range == "-0.2967:0.5236" and args.posture == "0:0.26"
+    with pytest.raises(SystemExit):  # argparse alone reads the value as an option
+        build_parser().parse_args(argv)
+    args = build_parser().parse_args(_join_ranges(["tune", "--posture", "-0.1:0.2"]))
+    assert args.posture == "-0.1:0.2"
+    # an option after it is left alone (argparse then says the value is missing)
+    assert _join_ranges(["tune", "--posture", "--json"]) == ["tune", "--posture", "--json"]

@@ -998,9 +998,31 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: options whose value is a range MIN:MAX that may start with a minus sign
+_RANGE_OPTIONS = ("--posture", "--posture-range")
+
+
+def _join_ranges(argv: list) -> list:
+    """`--posture-range -0.3:0.5` as `--posture-range=-0.3:0.5`: argparse reads a value
+    that starts with `-` (and is not a plain negative number) as an option."""
+    import re
+
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if (a in _RANGE_OPTIONS and i + 1 < len(argv)
+                and re.fullmatch(r"-[0-9.eE+-]*:[-0-9.eE+]*", argv[i + 1])):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     ap = build_parser()
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_join_ranges(list(sys.argv[1:] if argv is None else argv)))
     if args.cmd == "sweep":
         use_all_cpu_cores()
     if args.cmd in ("gait", "animate", "plot-sweep", "plot-atlas", "figures"):
