@@ -4,7 +4,7 @@ survives from there (docs/model.md, return maps and stability). Used by the tuni
 objective's robustness term, the tuning checks, the screen and the figures.
 
 `basin_fraction`: the fraction of a fixed box of start offsets around a cycle's apex
-that survives `n_steps` steps, run on the sweep engine (`sweep.steps_to_fall`). The box
+that survives `n_steps` steps, run on the sweep engine (`sweep.run_starts`). The box
 (`BASIN_BOX`): the trunk's apex height `y_c` scaled by `1 + a`, `a` in [-0.1, 0.1]
 (the paper's -7.5 % inside it); its forward speed `xd_c` scaled by `1 + b`, `b` in
 [-0.1, 0.1] (a horizontal push on the trunk alone: the foot keeps its velocity);
