@@ -246,6 +246,8 @@ class PoolRunner:
                     tick()
             if not errors.empty():
                 raise errors.get()
+            if stop.is_set():  # the threads saw it and ended before the loop did
+                raise KeyboardInterrupt
         except BaseException:
             stop.set()
             # a call in flight ends within `iterations` (about a second); a thread that
