@@ -8,6 +8,7 @@ points at the VPP), not from the vector form used in the package.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -105,11 +106,20 @@ def _ev(fn, direction):
 
 
 def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12,
-                 dense=None):
+                 dense=None, ground=None):
     """Reference simulation. Returns a list of events `(kind, t, state, phi_d)` and the
     final result label (same labels as the package). `dense`: a list that gets
-    `(t_start, t_end, solution)` of every segment (scipy dense output)."""
+    `(t_start, t_end, solution)` of every segment (scipy dense output). `ground`:
+    `(breaks, heights)` of a piecewise-constant ground (spec section 9; default flat
+    at 0): `h = heights[i]` with `i` the number of breaks `<= x`."""
+    breaks, heights = ([], [0.0]) if ground is None else (list(ground[0]),
+                                                          list(ground[1]))
+
+    def h_of(xx):
+        return heights[bisect.bisect_right(breaks, xx)]
+
     x = np.array(x0, float)
+    i_f = bisect.bisect_right(breaks, x[2])  # ground piece under the foot
     phi_d = p.phi0 + p.K * (p.xd_c_des - x[5]) if phi_d0 is None else phi_d0
     t = 0.0
     stance = False
@@ -120,10 +130,11 @@ def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12,
     out = []
     while True:
         def trunk_low(t, y):
-            return y[1] - p.y_c_min
+            return y[1] - h_of(y[0]) - p.y_c_min
 
         def hip_low(t, y):
-            return geometry(y, p)[1]
+            g = geometry(y, p)
+            return g[1] - h_of(g[0])
 
         def tilt(t, y):
             return p.theta_max - abs(y[4])
@@ -134,13 +145,21 @@ def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12,
                 return geometry(y, p)[4] - p.l0
             main = [("liftoff", _ev(lo, 1))]
         else:
-            def td(t, y):
-                return y[3]
+            def td(t, y, hf=heights[i_f]):
+                return y[3] - hf
             main = [("touchdown", _ev(td, -1))]
             if apex_pending:
                 def ap(t, y):
                     return y[6]
                 main.append(("apex", _ev(ap, -1)))
+            if i_f > 0:
+                def edge_left(t, y, b=breaks[i_f - 1]):
+                    return y[2] - b
+                main.append(("edge_left", _ev(edge_left, -1)))
+            if i_f < len(breaks):
+                def edge_right(t, y, b=breaks[i_f]):
+                    return b - y[2]
+                main.append(("edge_right", _ev(edge_right, -1)))
         evs = [m[1] for m in main] + falls
         sol = solve_ivp(lambda tt, y, pd=phi_d, st=stance: rhs(tt, y, p, pd, st),
                         (t, t_phase + p.t_phase_max), x, method="DOP853",
@@ -185,6 +204,10 @@ def simulate_ref(x0, p: RefParams, n_steps, phi_d0=None, rtol=1e-12, atol=1e-12,
             stance, t_phase, check_min = False, t, True
             apex_pending = x[6] > 0
             out.append(("liftoff", t, x, phi_d))
+        elif kind.startswith("edge"):
+            i_f += -1 if kind == "edge_left" else 1
+            if x[3] < heights[i_f]:
+                return out, "foot_hit_step"
         else:
             apex_pending = False
             if n_td > 0:

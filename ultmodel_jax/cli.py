@@ -163,7 +163,23 @@ def _model(args):
         validate(p, s, t)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    if getattr(args, "terrain", None) is not None:
+        from .terrain import parse
+
+        try:
+            t = dataclasses.replace(t, terrain=parse(args.terrain))
+        except ValueError as e:
+            raise CLIError(f"--terrain: {e}") from None
     return p, s, t
+
+
+def _terrain_opt(p: argparse.ArgumentParser):
+    p.add_argument("--terrain", default=None, metavar="SPEC",
+                   help="uneven ground (default flat): step:x=1.5,dh=-0.1 (a step down "
+                        "of 0.1 m at x = 1.5 m), rough:sigma=0.02,length=0.3,seed=3 "
+                        "(pieces of 0.3 m at N(0, 0.02^2) heights from x = 1 to 200 m), "
+                        "or a JSON file {\"breaks\": [...], \"heights\": [...]}; "
+                        "x in the frame of a run that starts at x_c = 0 (docs/model.md)")
 
 
 def _state(args, p, s):
@@ -285,6 +301,7 @@ def cmd_simulate(args):
         "t_end": float(sim.t_end),
         "x_end": [float(a) for a in np.asarray(sim.x_end)],
         "parameters": as_dict(p, s, t),
+        "terrain": t.terrain.as_json(),
         "version": __version__,
     }
     if r.schedule is not None:
@@ -340,7 +357,8 @@ def cmd_animate(args):
     p, s, sim = r.params, r.setpoints, r.sim
     tr = dense_trajectory(sim, p, s, dt=1e-3, per_step=_per_step(r))
     try:
-        n = animate(tr, p, args.out, fps=args.fps, speed=args.speed)
+        n = animate(tr, p, args.out, fps=args.fps, speed=args.speed,
+                    terrain=r.thresholds.terrain)
     except ValueError as e:
         raise CLIError(str(e)) from None
     from .plotting import run_summary
@@ -383,7 +401,7 @@ def cmd_sweep(args):
         name, spec = item.split("=", 1)
         axes.append((name.strip(), spec))
     p, s, t = _model(argparse.Namespace(set=args.set, xd_des=None, l0_des=None,
-                                        preset=args.preset))
+                                        preset=args.preset, terrain=args.terrain))
     state = None
     if args.state is not None:
         state, _ = _state(args, p, s)
@@ -580,6 +598,77 @@ def _objective(args):
     except ValueError as e:
         raise CLIError(str(e)) from None
     return dataclasses.replace(ob, posture=ob.posture or 1.0, posture_band=band)
+
+
+def cmd_uneven(args):
+    from . import uneven
+    from .cycles import find_limit_cycle
+
+    p, s, t = _model(args)
+    if args.z0 is not None:
+        z0 = _z0(args)
+    elif args.preset is not None:
+        from .presets import get
+
+        z0 = np.asarray(get(args.preset).z, float)
+    else:
+        raise CLIError("uneven: give the gait: --preset NAME (its cycle) or --z0 "
+                       "(an apex point near a cycle)")
+    if not (args.step_down or args.step_up or args.rough is not None):
+        raise CLIError("uneven: ask for at least one of --step-down, --step-up, "
+                       "--rough SIGMA")
+    if args.steps < 1:
+        raise CLIError(f"--steps must be >= 1, got {args.steps}")
+    if args.seeds < 1:
+        raise CLIError(f"--seeds must be >= 1, got {args.seeds}")
+    try:
+        cyc = find_limit_cycle(p, s, t, z0=z0, posture=False)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    where = f"at xd_c_des={float(s.xd_c_des):g}, l0_des={float(s.l0_des):g}"
+    if cyc.result.label != "converged":
+        print(f"ultmodel uneven: no cycle {where} from that start "
+              f"({cyc.result.label}); nothing to test", file=sys.stderr)
+        return EXIT_NO_RESULT
+    out = {"z": [float(v) for v in cyc.z],
+           "max_abs_multiplier": float(np.max(np.abs(cyc.multipliers))),
+           "n_steps": args.steps, "parameters": as_dict(p, s, t)}
+    try:
+        if args.step_down:
+            out["step_down"] = uneven.max_step(cyc.z, p, s, t, up=False,
+                                               n_steps=args.steps,
+                                               max_height=args.max_height,
+                                               lanes=args.lanes)
+        if args.step_up:
+            out["step_up"] = uneven.max_step(cyc.z, p, s, t, up=True, n_steps=args.steps,
+                                             max_height=args.max_height,
+                                             lanes=args.lanes)
+        if args.rough is not None:
+            out["rough"] = uneven.rough_survival(cyc.z, p, s, args.rough,
+                                                 length=args.length, seeds=args.seeds,
+                                                 n_steps=args.steps, thresholds=t,
+                                                 lanes=args.lanes)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if args.json:
+        print(dumps(out))
+        return 0
+    print(f"cycle {where}: max |lambda| = {out['max_abs_multiplier']:.4f}")
+    for key, word in (("step_down", "step down"), ("step_up", "step up")):
+        if key in out:
+            r = out[key]
+            lim = " (every height tried survived)" if r["at_limit"] else (
+                f"; {r['bracket'][1] * 100:.1f} cm falls ({r['first_fall']})")
+            print(f"largest {word} survived for {args.steps} steps: "
+                  f"{r['height'] * 100:.1f} cm{lim}; edge at x = {r['edge_x']:.3f} m")
+    if "rough" in out:
+        r = out["rough"]
+        lo, hi = r["interval"]
+        print(f"rough ground sigma = {r['sigma'] * 100:g} cm, pieces {r['length']:g} m: "
+              f"{r['survived']} of {r['seeds']} grounds survived {args.steps} steps "
+              f"(p = {r['probability']:.3f}, {r['confidence']:.0%} interval "
+              f"{lo:.3f} to {hi:.3f}); falls: {r['falls'] or 'none'}")
+    return 0
 
 
 def cmd_atlas(args):
@@ -782,6 +871,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("simulate", help="simulate N steps from a flight state")
     _common(sp)
+    _terrain_opt(sp)
     _start_opts(sp, 5)
     sp.add_argument("--dense-dt", type=float, default=None,
                     help="also return a dense trajectory sampled every DT seconds")
@@ -790,6 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     gp = sub.add_parser("gait", help="the paper's gait-cycle figure for this model")
     _common(gp)
+    _terrain_opt(gp)
     _start_opts(gp, 3)
     gp.add_argument("--out", required=True, help="output image (.png, .pdf, .svg)")
     gp.add_argument("--cycle", type=int, default=0,
@@ -800,6 +891,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     an = sub.add_parser("animate", help="animate the hopper over a few steps")
     _common(an)
+    _terrain_opt(an)
     _start_opts(an, 3)
     an.add_argument("--out", required=True, help="output .gif (or .mp4 with ffmpeg)")
     an.add_argument("--fps", type=int, default=25)
@@ -816,6 +908,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="another axis (repeatable): any parameter, set-point, "
                          "threshold, a start offset d_<state> (e.g. d_y_c), or phi_d0")
     _preset_opt(sw)
+    _terrain_opt(sw)
     sw.add_argument("--schedule", default=None, metavar="ATLAS.nc",
                     help="each cell runs on the gains an atlas gives at its set-point "
                          "(bilinear on certified cells); cells outside its certified "
@@ -889,6 +982,31 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--no-progress", action="store_true")
     at.add_argument("--json", action="store_true", help="print a JSON summary")
     at.set_defaults(func=cmd_atlas)
+
+    un = sub.add_parser("uneven", help="robustness of a gait on uneven ground: largest "
+                                       "step down/up survived, rough-ground survival")
+    _common(un)
+    un.add_argument("--z0", default=None,
+                    help="apex point near the cycle (JSON list of 9); default with "
+                         "--preset: the preset's cycle")
+    un.add_argument("--step-down", action="store_true",
+                    help="the largest step down survived (batched bisection)")
+    un.add_argument("--step-up", action="store_true",
+                    help="the largest step up survived")
+    un.add_argument("--max-height", type=float, default=0.3,
+                    help="largest step height tried (m), default 0.3")
+    un.add_argument("--rough", type=float, default=None, metavar="SIGMA",
+                    help="survival probability on rough ground of roughness SIGMA (m)")
+    un.add_argument("--length", type=float, default=0.3,
+                    help="rough ground's piece length (m), default 0.3")
+    un.add_argument("--seeds", type=int, default=200,
+                    help="rough grounds tried (default 200)")
+    un.add_argument("--steps", type=int, default=100,
+                    help="steps to survive (default 100)")
+    un.add_argument("--lanes", type=int, default=64,
+                    help="sweep-engine lanes per device (default 64; results do not "
+                         "depend on it)")
+    un.set_defaults(func=cmd_uneven)
 
     fp = sub.add_parser("fixed-point", help="a limit cycle by Newton with the exact "
                                             "Jacobian, its multipliers and stability")

@@ -15,7 +15,9 @@ class SegmentArgs(eqx.Module):
 
     `stance` and `apex_enabled` are boolean arrays, so that lanes in different phases
     share one program; `trig` (static) picks the sin/cos/atan2 implementation
-    (`dynamics.LIBRARY` or `dynamics.POLYNOMIAL`)."""
+    (`dynamics.LIBRARY` or `dynamics.POLYNOMIAL`); `ground` is the piece of
+    `thresholds.terrain` under the foot (int32; None or 0 on flat ground);
+    `edge_only` (bool, uneven ground): where True every event but the edge is off."""
 
     params: Params
     setpoints: Setpoints
@@ -23,6 +25,8 @@ class SegmentArgs(eqx.Module):
     stance: jnp.ndarray
     apex_enabled: jnp.ndarray
     thresholds: Thresholds | None = None
+    ground: jnp.ndarray | None = None
+    edge_only: jnp.ndarray | None = None
     trig: str = eqx.field(static=True, default=LIBRARY)
 
 

@@ -48,7 +48,8 @@ import optimistix as optx
 from . import controller as ctl
 from . import dynamics as dyn
 from . import events as ev
-from . import rk
+from . import hybrid, rk, terrain
+from .dynamics import IX
 from .hybrid import (
     KIND_APEX,
     KIND_TOUCHDOWN,
@@ -91,7 +92,7 @@ class Lane(eqx.Module):
     dt: jnp.ndarray
     f0: jnp.ndarray  # (10,) vector field at the current point (FSAL)
     pid_state: tuple
-    ev_prev: jnp.ndarray  # (6,) event function values at the current point
+    ev_prev: jnp.ndarray  # (7,) event function values at the current point
     seg_steps: jnp.ndarray  # solver steps in the current segment
     cell: jnp.ndarray  # int32 cell index, -1 when idle
     params: Params
@@ -106,7 +107,8 @@ TRIG = dyn.POLYNOMIAL
 
 
 def _args(hs: HybridState, p, s, th):
-    return ev.segment_args(p, s, hs.phi_d, hs.stance, hs.apex_enabled, th, TRIG)
+    return ev.segment_args(p, s, hs.phi_d, hs.stance, hs.apex_enabled, th, TRIG,
+                           hs.ground)
 
 
 def _event_values(t, x, args):
@@ -129,7 +131,7 @@ def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[j], tree)  # noqa: E731
     p, s, th = take(cells.params), take(cells.setpoints), take(cells.thresholds)
     x0, phi0 = cells.x0[j], cells.phi_d0[j]
-    hs = start_check(flight_start(x0, 0.0, phi0), p, th, TRIG)
+    hs = start_check(flight_start(x0, 0.0, phi0, th), p, th, TRIG)
     args = _args(hs, p, s, th)
     # A fixed small first step (the controller grows it by up to 10x per step); cheaper
     # than diffrax's initial-step selection.
@@ -219,7 +221,7 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
         t0, t1, err, lanes.pid_state)
     finite = jnp.all(jnp.isfinite(y1), axis=0)
     keep = keep & finite
-    ev_new = _event_values(t1, y1, args)  # (6, lanes)
+    ev_new = _event_values(t1, y1, args)  # (7, lanes)
     ev_prev = lanes.ev_prev
     up = (ev_new > 0) & (ev_prev <= 0)
     down = (ev_new <= 0) & (ev_prev > 0)
@@ -299,18 +301,35 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
     interp = tab.interpolation(t0=st.t0, t1=st.t1, y0=hs.x, y1=st.y1, k=st.k)
     trig = st.trig
 
-    def g(t, _):
-        # lanes without a crossing solve a trivial problem (converged at once)
-        val = _event_values(t, interp.evaluate(t), args)[st.idx]
-        return jnp.where(trig, val, t - st.t_guess)
+    def locate(idx, t_guess, on):
+        def g(t, _):
+            # lanes without a crossing solve a trivial problem (converged at once)
+            val = _event_values(t, interp.evaluate(t), args)[idx]
+            return jnp.where(on, val, t - t_guess)
 
-    sol = optx.root_find(g, optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
-                         st.t_guess, options=dict(lower=st.t0, upper=st.t1),
-                         throw=False, max_steps=64)
-    t_ev = jnp.clip(sol.value, st.t0, st.t1)
-    t_ev, x_ev = _polish_event(tab, st.t0, hs.x, L.f0, args, t_ev, st.idx,
-                               st.t1)
-    event = jnp.where(trig, st.idx, ev.EV_NONE)
+        sol = optx.root_find(g, optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
+                             t_guess, options=dict(lower=st.t0, upper=st.t1),
+                             throw=False, max_steps=64)
+        t_ev = jnp.clip(sol.value, st.t0, st.t1)
+        return _polish_event(tab, st.t0, hs.x, L.f0, args, t_ev, idx, st.t1)
+
+    idx = st.idx
+    t_ev, x_ev = locate(idx, st.t_guess, trig)
+    tr = L.thresholds.terrain
+    if not tr.is_flat:
+        # An event found with the foot beyond its ground piece's edge came after the
+        # foot passed the edge (the linear estimates ordered them wrongly): locate
+        # the edge instead (as `hybrid.advance` does for `simulate`).
+        beyond = (trig & ~hs.stance & (idx != ev.EV_EDGE)
+                  & (terrain.edge_distance(tr, hs.ground, x_ev[IX["x_f"]])
+                     < -hybrid.EDGE_TOL))
+        e0, e1 = L.ev_prev[ev.EV_EDGE], st.ev_new[ev.EV_EDGE]
+        guess = st.t0 + jnp.clip(e0 / (e0 - e1), 0.0, 1.0) * (st.t1 - st.t0)
+        t_e, x_e = locate(jnp.asarray(ev.EV_EDGE, jnp.int32),
+                          jnp.where(beyond, guess, st.t_guess), beyond)
+        idx = jnp.where(beyond, ev.EV_EDGE, idx).astype(jnp.int32)
+        t_ev, x_ev = jnp.where(beyond, t_e, t_ev), jnp.where(beyond, x_e, x_ev)
+    event = jnp.where(trig, idx, ev.EV_NONE)
     t_tr = jnp.where(trig, t_ev, st.t1)
     x_tr = jnp.where(trig, x_ev, st.y1)
     new_hs, kind = apply_transition(hs, x_tr, t_tr, event, st.failure, L.params,

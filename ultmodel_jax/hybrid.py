@@ -8,6 +8,9 @@ Segments end in a transition, each followed by its reset and checks (docs/model.
 - lift-off (stance): phase -> flight; falls: stance shorter than `t_phase_min`, foot
   unable to leave the ground;
 - apex (flight): recorded, the flight continues;
+- edge (flight, uneven ground only): the foot passes a breakpoint of the terrain; no
+  reset, the ground piece under the foot changes; fall: the foot is below the new
+  piece's height (it hit a step up);
 - the state-based falls (trunk low, hip below ground, tilt), the phase time limit and
   solver failures end the run with their result code.
 """
@@ -15,18 +18,20 @@ Segments end in a transition, each followed by its reset and checks (docs/model.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from . import controller as ctl
 from . import dynamics as dyn
 from . import events as ev
+from . import terrain
 from .dynamics import IX, LIBRARY
 from .params import Params, Setpoints, Thresholds
 from .results import Result
 from .solver import SolverOptions, solve_segment
 
 # Kinds of a completed transition.
-KIND_NONE, KIND_TOUCHDOWN, KIND_LIFTOFF, KIND_APEX = 0, 1, 2, 3
+KIND_NONE, KIND_TOUCHDOWN, KIND_LIFTOFF, KIND_APEX, KIND_EDGE = 0, 1, 2, 3, 4
 
 
 class HybridState(eqx.Module):
@@ -41,10 +46,20 @@ class HybridState(eqx.Module):
     check_min_duration: jnp.ndarray  # bool, False for the initial (partial) flight
     done: jnp.ndarray  # bool, the run has stopped
     code: jnp.ndarray  # int32 Result: COMPLETED while running, else why it stopped
+    ground: jnp.ndarray  # int32, the terrain's piece under the foot (0 on flat ground)
 
 
-def flight_start(x, t, phi_d) -> HybridState:
-    """A state in flight at time `t` (e.g. an apex), not right after a lift-off."""
+def _ground(x, thresholds):
+    """The terrain piece under the foot of `x` (0 without thresholds or on flat
+    ground)."""
+    if thresholds is None or thresholds.terrain.is_flat:
+        return jnp.asarray(0, jnp.int32)
+    return terrain.index(thresholds.terrain, x[IX["x_f"]])
+
+
+def flight_start(x, t, phi_d, thresholds: Thresholds | None = None) -> HybridState:
+    """A state in flight at time `t` (e.g. an apex), not right after a lift-off
+    (`thresholds`: for the ground under the foot on uneven ground)."""
     x = jnp.asarray(x, jnp.float64)
     return HybridState(
         x=x,
@@ -56,10 +71,11 @@ def flight_start(x, t, phi_d) -> HybridState:
         check_min_duration=jnp.asarray(False),
         done=jnp.asarray(False),
         code=jnp.asarray(Result.COMPLETED, jnp.int32),
+        ground=_ground(x, thresholds),
     )
 
 
-def stance_start(x, t, phi_d) -> HybridState:
+def stance_start(x, t, phi_d, thresholds: Thresholds | None = None) -> HybridState:
     """A state just after a touchdown impact (foot at rest on the ground)."""
     x = jnp.asarray(x, jnp.float64)
     return HybridState(
@@ -72,26 +88,37 @@ def stance_start(x, t, phi_d) -> HybridState:
         check_min_duration=jnp.asarray(True),
         done=jnp.asarray(False),
         code=jnp.asarray(Result.COMPLETED, jnp.int32),
+        ground=_ground(x, thresholds),
     )
 
 
-def liftoff_start(x, t, phi_d) -> HybridState:
+def liftoff_start(x, t, phi_d, thresholds: Thresholds | None = None) -> HybridState:
     """A state right at lift-off (foot at rest, `l = l0`), entering flight."""
-    hs = flight_start(x, t, phi_d)
+    hs = flight_start(x, t, phi_d, thresholds)
     return eqx.tree_at(lambda h: h.check_min_duration, hs, jnp.asarray(True))
 
 
 def start_check(hs: HybridState, params: Params, thresholds: Thresholds,
                 trig: str = LIBRARY) -> HybridState:
-    """Stop at once (with its code) if the start state already meets a fall condition."""
+    """Stop at once (with its code) if the start state already meets a fall condition
+    (and locate the ground piece under the foot)."""
     code = ev.fall_code(hs.x, params, thresholds, trig)
-    code = jnp.where((~hs.stance) & (hs.x[IX["y_f"]] < 0.0), Result.INVALID_START, code)
+    ground = _ground(hs.x, thresholds)
+    y_f = hs.x[IX["y_f"]]
+    if not thresholds.terrain.is_flat:
+        y_f = y_f - terrain.height_of(thresholds.terrain, ground)
+    code = jnp.where((~hs.stance) & (y_f < 0.0), Result.INVALID_START, code)
     bad = code != 0
     return eqx.tree_at(
-        lambda h: (h.done, h.code),
+        lambda h: (h.done, h.code, h.ground),
         hs,
-        (hs.done | bad, jnp.where(bad, code, hs.code).astype(jnp.int32)),
+        (hs.done | bad, jnp.where(bad, code, hs.code).astype(jnp.int32), ground),
     )
+
+
+#: m: a transition found with the foot this far beyond the edge of its ground piece
+#: came after the foot passed the edge (see `advance`)
+EDGE_TOL = 1e-9
 
 
 def advance(hs: HybridState, params: Params, setpoints: Setpoints,
@@ -100,7 +127,56 @@ def advance(hs: HybridState, params: Params, setpoints: Setpoints,
 
     Returns `(new_state, kind)` with `kind` one of `KIND_*` (`KIND_NONE` if the run
     stopped in this segment, or had already stopped: then the state is unchanged).
+
+    On uneven ground the segment goes on through the foot's edge events (no reset,
+    the vector field does not see the ground) up to the next other transition, so a
+    segment is the same on any ground: touchdown, lift-off or apex (`KIND_EDGE` only
+    if `4 n + 4` solves in a row, `n` breakpoints, ended at an edge). diffrax reports
+    the first event *in priority order* among those that fired in one solver step,
+    and the edge comes last: a transition found with the foot more than `EDGE_TOL`
+    beyond its piece's edge happened after the foot passed the edge, so the segment
+    is solved again from its start, up to that time, for the edge alone, and goes on
+    from the edge. All in one `lax.while_loop` around one segment solve.
     """
+    if thresholds.terrain.is_flat:
+        return _advance_one(hs, params, setpoints, thresholds, opts)
+    tr = thresholds.terrain
+    n_max = 4 * tr.breaks.shape[0] + 4
+
+    def cond(c):
+        _, kind, i, retry, _ = c
+        return ((kind == KIND_EDGE) | retry) & (i < n_max)
+
+    def body(c):
+        h, _, i, retry, t_cap = c
+        active = ~h.done
+        t1 = jnp.where(active, h.t_phase_start + thresholds.t_phase_max, h.t)
+        t1 = jnp.maximum(t1, h.t)
+        t1 = jnp.where(retry, jnp.minimum(t1, t_cap), t1)
+        seg = solve_segment(h.x, h.t, t1, h.phi_d, h.stance, h.apex_enabled, params,
+                            setpoints, thresholds, opts, ground=h.ground,
+                            edge_only=retry)
+        ok = seg.failure == 0
+        beyond = (active & ~retry & ~h.stance & ok & (seg.event != ev.EV_EDGE)
+                  & (seg.event != ev.EV_NONE)
+                  & (terrain.edge_distance(tr, h.ground, seg.x[IX["x_f"]]) < -EDGE_TOL))
+        # a solve for the edge alone ends on the edge (or, within tolerance, at t_cap)
+        event = jnp.where(retry & ok, ev.EV_EDGE, seg.event)
+        h2, k2 = apply_transition(h, seg.x, seg.t, event, seg.failure, params,
+                                  setpoints, thresholds)
+        h2 = jax.tree_util.tree_map(lambda a, b: jnp.where(beyond, a, b), h, h2)
+        k2 = jnp.where(beyond, KIND_NONE, k2)
+        return h2, k2, i + 1, beyond, seg.t
+
+    new, kind, *_ = jax.lax.while_loop(
+        cond, body, (hs, jnp.asarray(KIND_EDGE, jnp.int32), jnp.asarray(0, jnp.int32),
+                     jnp.asarray(False), hs.t))
+    return new, kind
+
+
+def _advance_one(hs: HybridState, params: Params, setpoints: Setpoints,
+                 thresholds: Thresholds, opts: SolverOptions):
+    """One segment solve and its transition (flat ground)."""
     active = ~hs.done
     t1 = jnp.where(active, hs.t_phase_start + thresholds.t_phase_max, hs.t)
     t1 = jnp.maximum(t1, hs.t)
@@ -122,6 +198,12 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
     is_td = event == ev.EV_TOUCHDOWN
     is_lo = event == ev.EV_LIFTOFF
     is_ap = event == ev.EV_APEX
+    is_edge = event == ev.EV_EDGE
+    flat = thresholds.terrain.is_flat
+    # the foot's ground piece after an edge (unchanged otherwise)
+    ground = hs.ground if flat else jnp.where(
+        is_edge, terrain.crossed_index(thresholds.terrain, hs.ground, x[IX["x_f"]]),
+        hs.ground).astype(jnp.int32)
 
     # Why the run stops here (0: it goes on). Later assignments take priority.
     code = jnp.where(event == ev.EV_NONE,
@@ -135,6 +217,9 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
         is_lo & (ev.foot_lift_acceleration(x, params, setpoints, hs.phi_d, trig) <= 0.0),
         Result.FOOT_STUCK, code)
     code = jnp.where(is_lo & too_short, Result.STANCE_TOO_SHORT, code)
+    if not flat:
+        below = x[IX["y_f"]] - terrain.height_of(thresholds.terrain, ground) < 0.0
+        code = jnp.where(is_edge & below, Result.FOOT_HIT_STEP, code)
     state_fall = ev.fall_code(x, params, thresholds, trig)
     code = jnp.where(state_fall != 0, state_fall, code)
     code = jnp.where(event == ev.EV_TRUNK_LOW, Result.TRUNK_LOW, code)
@@ -145,7 +230,9 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
     stopped = code != 0
 
     kind = jnp.where(is_td, KIND_TOUCHDOWN,
-                     jnp.where(is_lo, KIND_LIFTOFF, jnp.where(is_ap, KIND_APEX, KIND_NONE)))
+                     jnp.where(is_lo, KIND_LIFTOFF,
+                               jnp.where(is_ap, KIND_APEX,
+                                         jnp.where(is_edge, KIND_EDGE, KIND_NONE))))
     kind = jnp.where(stopped | ~active, KIND_NONE, kind)
 
     x_new = jnp.where(kind == KIND_TOUCHDOWN, ev.touchdown_reset(x), x)
@@ -164,5 +251,6 @@ def apply_transition(hs: HybridState, x, t, event, failure, params: Params,
         check_min_duration=hs.check_min_duration | new_phase,
         done=hs.done | (active & stopped),
         code=jnp.where(active & stopped, code, hs.code).astype(jnp.int32),
+        ground=jnp.where(active & ~stopped, ground, hs.ground).astype(jnp.int32),
     )
     return new, jnp.asarray(kind, jnp.int32)

@@ -15,6 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import terrain as _terrain
+from .terrain import Terrain
+
 
 def _f64(x):
     return jnp.asarray(x, dtype=jnp.float64)
@@ -59,12 +62,16 @@ class Setpoints(eqx.Module):
 
 
 class Thresholds(eqx.Module):
-    """Fall conditions of docs/model.md, transitions and falls (each one is a parameter)."""
+    """Fall conditions of docs/model.md, transitions and falls (each one is a parameter),
+    and the ground they are measured from: `terrain` (`ultmodel_jax.terrain.Terrain`,
+    default flat at 0, the paper's ground; not one of the named numbers
+    `THRESHOLD_NAMES`)."""
 
     y_c_min: jax.Array = eqx.field(converter=_f64, default=0.5)  # m, lowest trunk CoM
     theta_max: jax.Array = eqx.field(converter=_f64, default=1.2)  # rad, |theta| limit
     t_phase_max: jax.Array = eqx.field(converter=_f64, default=2.0)  # s, longest phase
     t_phase_min: jax.Array = eqx.field(converter=_f64, default=0.005)  # s, shortest
+    terrain: Terrain = eqx.field(default_factory=Terrain.flat)
 
 
 # name -> (predicate on a float, allowed range in words)
@@ -95,7 +102,8 @@ _RULES: dict[str, tuple] = {
 
 PARAM_NAMES = tuple(f.name for f in dataclasses.fields(Params))
 SETPOINT_NAMES = tuple(f.name for f in dataclasses.fields(Setpoints))
-THRESHOLD_NAMES = tuple(f.name for f in dataclasses.fields(Thresholds))
+THRESHOLD_NAMES = tuple(f.name for f in dataclasses.fields(Thresholds)
+                        if f.name != "terrain")
 ALL_NAMES = PARAM_NAMES + SETPOINT_NAMES + THRESHOLD_NAMES
 
 
@@ -138,6 +146,7 @@ def validate(params: Params, setpoints: Setpoints, thresholds: Thresholds) -> No
                        (thresholds, THRESHOLD_NAMES)):
         for name in names:
             _check_leaf(name, getattr(obj, name))
+    _terrain.validate(thresholds.terrain)
     l0, l0_des = params.l0, setpoints.l0_des
     if _is_concrete(l0) and _is_concrete(l0_des):
         _check_leaf("l0_des", l0_des)

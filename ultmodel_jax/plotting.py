@@ -156,11 +156,25 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
     return fig
 
 
+def _ground(ax, terrain, xmin, xmax):
+    """The ground line: flat at 0, or the terrain's steps between `xmin` and `xmax`."""
+    if terrain is None or terrain.is_flat:
+        ax.axhline(0.0 if terrain is None else float(np.asarray(terrain.heights)[0]),
+                   color="0.3", lw=1)
+        return
+    b, h = np.asarray(terrain.breaks), np.asarray(terrain.heights)
+    inside = (b > xmin) & (b < xmax)
+    xs = np.concatenate([[xmin], b[inside], [xmax]])
+    i0 = int(np.searchsorted(b, xmin, side="right"))
+    hs = h[i0:i0 + len(xs) - 1]
+    ax.stairs(hs, xs, color="0.3", lw=1, baseline=None)
+
+
 def animate(traj: Trajectory, params: Params, out: str, fps: int = 30,
-            speed: float = 0.25):
+            speed: float = 0.25, terrain=None):
     """Write a GIF (or MP4 where ffmpeg exists and `out` ends in .mp4) of the hopper
-    moving: trunk, leg, foot, and in stance the VPP and the ground reaction.
-    `speed` < 1 is slow motion."""
+    moving: trunk, leg, foot, and in stance the VPP and the ground reaction (on
+    `terrain`, a `terrain.Terrain`, default flat). `speed` < 1 is slow motion."""
     if not out.endswith((".gif", ".mp4")):
         raise ValueError(f"animation output must end in .gif or .mp4, got {out!r}")
     if out.endswith(".mp4") and shutil.which("ffmpeg") is None:
@@ -185,10 +199,11 @@ def animate(traj: Trajectory, params: Params, out: str, fps: int = 30,
                             transform=ax.transAxes, fontsize=9))
         return arts
 
-    ax.axhline(0.0, color="0.3", lw=1)
+    _ground(ax, terrain, xmin, xmax)
     ax.set_aspect("equal")
     ax.set_xlim(xmin, xmax)
-    ax.set_ylim(-0.1, 1.7)
+    lo = 0.0 if terrain is None else min(0.0, float(np.asarray(terrain.heights).min()))
+    ax.set_ylim(lo - 0.1, 1.7)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     fig.tight_layout()

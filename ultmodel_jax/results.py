@@ -27,6 +27,7 @@ class Result(enum.IntEnum):
     SOLVER_MAX_STEPS = 13
     INVALID_START = 14
     NO_APEX = 15
+    FOOT_HIT_STEP = 16
 
     @property
     def label(self) -> str:
@@ -60,6 +61,8 @@ _MESSAGES = {
     Result.INVALID_START: "the start state is not a valid flight state (foot below "
     "ground)",
     Result.NO_APEX: "the flight had no apex (return map undefined)",
+    Result.FOOT_HIT_STEP: "fall: the swinging foot hit a step up (it passed the step's "
+    "edge below the new ground height)",
 }
 
 RESULT_LABELS = {int(r): r.label for r in Result}

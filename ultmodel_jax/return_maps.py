@@ -184,7 +184,7 @@ def apex_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> MapR
     """Apex to apex: flight down to touchdown, stance, flight up to the next apex."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     x, phi_d = apex_to_state(z)
-    hs = flight_start(x, 0.0, phi_d)
+    hs = flight_start(x, 0.0, phi_d, thresholds)
     # touchdown, lift-off, apex (or touchdown)
     hs, kind, lo, log = _segments(hs, (False, False, False), 1, params, setpoints,
                              thresholds, opts)
@@ -195,7 +195,7 @@ def touchdown_map(z, params=None, setpoints=None, thresholds=None, opts=None) ->
     """Touchdown to touchdown (post-impact states)."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     x, phi_d = touchdown_to_state(z, params, setpoints)
-    hs = stance_start(x, 0.0, phi_d)
+    hs = stance_start(x, 0.0, phi_d, thresholds)
     # lift-off, apex or touchdown, touchdown if the one before was an apex
     hs, _, lo, log = _segments(hs, (False, False, True), 0, params, setpoints, thresholds,
                           opts)
@@ -206,7 +206,7 @@ def liftoff_map(z, params=None, setpoints=None, thresholds=None, opts=None) -> M
     """Lift-off to lift-off."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     x, phi_d = liftoff_to_state(z, params)
-    hs = liftoff_start(x, 0.0, phi_d)
+    hs = liftoff_start(x, 0.0, phi_d, thresholds)
     bad = ~jnp.isfinite(x[0])  # hip higher than l0 above the foot: no such lift-off
     hs = eqx.tree_at(lambda h: (h.done, h.code), hs,
                      (bad, jnp.where(bad, Result.INVALID_START, hs.code).astype(jnp.int32)))

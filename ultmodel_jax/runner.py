@@ -131,7 +131,8 @@ class PoolRunner:
         """The compiled `(init, advance)` programs for `dev`: from this process's
         memory, else from the program cache (`compile_cache`), else compiled."""
         key = (self.lanes, self.queue, self.opts, dev.id,
-               str(jax.tree_util.tree_structure(q)))
+               str(jax.tree_util.tree_structure(q)),
+               tuple(np.shape(a) for a in jax.tree_util.tree_leaves(q)))
         with _PROGRAMS_LOCK:
             if key in _PROGRAMS:
                 return _PROGRAMS[key]

@@ -50,6 +50,7 @@ from .return_maps import to_section
 from .simulation import default_phi_d
 from .solver import SolverOptions
 from .starts import upright_state
+from .terrain import broadcast as broadcast_terrain
 
 #: the default search box: name -> (low, high, scale). `delta` (the VPP's offset angle
 #: from the trunk axis, a controller parameter of Table I, 0 there) is searched over
@@ -211,7 +212,8 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
         s = Setpoints(jnp.full((m,), xd), jnp.full((m,), float(setpoints.l0_des)))
         s_start = Setpoints(jnp.asarray(fr[k] * xd), s.l0_des)
         th = Thresholds(**{f: jnp.full((m,), float(getattr(thresholds, f)))
-                           for f in THRESHOLD_NAMES})
+                           for f in THRESHOLD_NAMES},
+                        terrain=broadcast_terrain(thresholds.terrain, m))
         x0 = jax.vmap(upright_state)(p, s_start)
         phi = jax.vmap(default_phi_d)(x0, p, s)
         return Cells(p, s, th, x0, phi, jnp.ones((m,), bool))

@@ -105,7 +105,7 @@ def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_
     if advance_k is None:
         def advance_k(hs, n_td, th, op):
             return advance(hs, params, setpoints, th, op)
-    hs = start_check(flight_start(x0, 0.0, phi_d0), params, thresholds)
+    hs = start_check(flight_start(x0, 0.0, phi_d0, thresholds), params, thresholds)
     carry0 = (
         hs,
         jnp.asarray(0, jnp.int32),  # touchdowns so far

@@ -81,15 +81,19 @@ def with_defaults(params=None, setpoints=None, thresholds=None, opts=None):
 
 
 def solve_segment(x0, t0, t1, phi_d, stance, apex_enabled, params, setpoints,
-                  thresholds, opts: SolverOptions, saveat=None):
-    """Integrate the closed-loop vector field from `(t0, x0)` until an event or `t1`."""
+                  thresholds, opts: SolverOptions, saveat=None, ground=None,
+                  edge_only=None):
+    """Integrate the closed-loop vector field from `(t0, x0)` until an event or `t1`
+    (`ground`: the terrain piece under the foot, on uneven ground; `edge_only`: a
+    boolean array, where True only the edge event is on; see `hybrid.advance`)."""
     event = diffrax.Event(
         cond_fn=ev.EVENT_FNS,
         root_finder=optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
         direction=ev.EVENT_DIRECTIONS,
     )
     args = ev.segment_args(params, setpoints, phi_d, jnp.asarray(stance),
-                           jnp.asarray(apex_enabled), thresholds)
+                           jnp.asarray(apex_enabled), thresholds, ground=ground,
+                           edge_only=edge_only)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(ctl.vector_field),
         opts.solver,

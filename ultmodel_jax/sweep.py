@@ -69,6 +69,7 @@ from .solver import SolverOptions
 from .starts import PAPER_STATES, START_NAMES, upright_state
 from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E402, F401
 from .sweep_store import _Progress, _touch, _wait_for  # noqa: E402
+from .terrain import broadcast as broadcast_terrain
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
 SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",)
@@ -161,7 +162,9 @@ class SweepSpec:
             "phi_d0": self.phi_d0,
             "n_steps": self.n_steps,
             "solver": self.opts.describe(),
-        } | ({} if self.schedule is None else {"schedule": {
+        } | ({} if self.thresholds.terrain.is_flat else {
+            "terrain": self.thresholds.terrain.as_json()}
+        ) | ({} if self.schedule is None else {"schedule": {
             "atlas": self.schedule[0], "gains_sha256": hashlib.sha256(
                 np.ascontiguousarray(self.schedule[1]).tobytes()).hexdigest()}})
 
@@ -261,6 +264,8 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
         for f in names:
             base = np.broadcast_to(np.asarray(getattr(obj, f), np.float64), (n,))
             kw[f] = np.asarray(values.get(f, base), np.float64)
+        if isinstance(obj, Thresholds):
+            kw["terrain"] = broadcast_terrain(obj.terrain, n)
         return dataclasses.replace(obj, **kw)
 
     p = build(spec.params, PARAM_NAMES)
@@ -340,6 +345,8 @@ def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0,
                 raise ValueError(f"{f} must be a number or have shape ({n},), got "
                                  f"{v.shape}")
             kw[f] = np.broadcast_to(v, (n,))
+        if isinstance(obj, Thresholds):
+            kw["terrain"] = broadcast_terrain(obj.terrain, n)
         return dataclasses.replace(obj, **kw)
 
     p = rows(params, PARAM_NAMES)

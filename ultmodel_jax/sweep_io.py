@@ -65,6 +65,7 @@ def to_dataset(spec: SweepSpec, results: dict):
              "axes": " ".join(dims), "config": json.dumps(spec.config(), sort_keys=True),
              "versions": json.dumps(versions(), sort_keys=True),
              "result_codes": json.dumps({RESULT_LABELS[c]: c for c in codes})}
+    attrs["terrain"] = spec.thresholds.terrain.describe()
     for k, v in as_dict(spec.params, spec.setpoints, spec.thresholds).items():
         attrs[f"param_{k}"] = v
     for k, v in spec.opts.describe().items():

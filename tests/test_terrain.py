@@ -1,0 +1,279 @@
+"""Uneven ground (docs/model.md, uneven ground): the terrain in the simulator, the
+sweep engine and the return maps, against the SciPy reference (tests/reference_model.py,
+its own terrain code), an analytic ballistic drop, flat ground bit for bit, and the
+Jacobian through a touchdown on a step against central differences."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import event_list
+from reference_model import RefParams, simulate_ref
+
+import ultmodel_jax as u
+from ultmodel_jax import presets
+from ultmodel_jax import terrain as T
+from ultmodel_jax.results import Result
+from ultmodel_jax.return_maps import apex_map, apex_to_state
+from ultmodel_jax.terrain import Terrain
+
+TOL = 1e-7  # as tests/test_reference.py: event times and states, absolute
+
+PRESET = presets.get("upright_5.0_0.087")
+
+
+def _gait():
+    p = PRESET.params(u.Params())
+    s = u.Setpoints(*PRESET.setpoint)
+    x0, phi = apex_to_state(jnp.asarray(PRESET.z))
+    return p, s, np.asarray(x0), float(phi)
+
+
+def _ref_params(p, s):
+    names = [f for f in u.params.PARAM_NAMES]
+    return RefParams(**{n: float(getattr(p, n)) for n in names},
+                     xd_c_des=float(s.xd_c_des), l0_des=float(s.l0_des))
+
+
+# ------------------------------------------------------------------ terrain objects
+
+def test_height_index_and_edges():
+    tr = Terrain(np.array([1.0, 2.0, 3.5]), np.array([0.0, -0.1, 0.05, 0.2]))
+    xs = np.array([-5.0, 0.999, 1.0, 1.5, 2.0, 3.49, 3.5, 10.0])
+    want_i = [0, 0, 1, 1, 2, 2, 3, 3]  # a point on a breakpoint stands to its right
+    assert [int(T.index(tr, x)) for x in xs] == want_i
+    assert [float(T.height(tr, x)) for x in xs] == [tr.heights[i] for i in want_i]
+    # the engine's row layout: breakpoint axis first, lanes last
+    rows = T.Terrain(np.repeat(tr.breaks[:, None], len(xs), 1),
+                     np.repeat(tr.heights[:, None], len(xs), 1))
+    assert np.asarray(T.index(rows, jnp.asarray(xs))).tolist() == want_i
+    assert float(T.edge_distance(tr, 1, 1.2)) == pytest.approx(0.2)
+    assert float(T.edge_distance(tr, 1, 1.9)) == pytest.approx(0.1)
+    assert int(T.crossed_index(tr, 1, 2.0 - 1e-12)) == 2
+    assert int(T.crossed_index(tr, 1, 1.0 + 1e-12)) == 0
+    assert float(T.edge_distance(Terrain.step(1.0, 0.1), 0, -3.0)) == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("text,fragment", [
+    ("step:x=1.5", "missing dh"),
+    ("step:x=a,dh=0.1", "x must be a number"),
+    ("step:x=1,dh=0.1,w=2", "unknown key 'w'"),
+    ("rough:sigma=0.02", "missing length"),
+    ("rough:sigma=-1,length=0.3", "sigma must be >= 0"),
+    ("hills", "expected flat, step"),
+])
+def test_bad_terrain_text_is_a_clear_error(text, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        T.parse(text)
+
+
+def test_bad_terrain_arrays_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="strictly increasing"):
+        T.validate(Terrain(np.array([2.0, 1.0]), np.zeros(3)))
+    with pytest.raises(ValueError, match="one entry more"):
+        T.validate(Terrain(np.array([1.0]), np.zeros(3)))
+    f = tmp_path / "bad.json"
+    f.write_text('{"breaks": [1.0]}')
+    with pytest.raises(ValueError, match="terrain file"):
+        T.parse(str(f))
+    f.write_text('{"breaks": [1.0, 2.0], "heights": [0, -0.1, 0]}')
+    tr = T.parse(str(f))
+    assert tr.n_breaks == 2
+    with pytest.raises(ValueError, match="strictly increasing"):
+        u.simulate(np.zeros(10) + [0, 1.2, 0.3, 0.2, 0, 5, 0, 5, 0, 0],
+                   thresholds=u.Thresholds(terrain=Terrain(np.array([2.0, 1.0]),
+                                                           np.zeros(3))))
+
+
+def test_parse_forms():
+    assert T.parse("flat").is_flat
+    st = T.parse("step:x=1.5,dh=-0.1")
+    assert np.asarray(st.breaks).tolist() == [1.5]
+    assert np.asarray(st.heights).tolist() == [0.0, -0.1]
+    r1, r2 = T.parse("rough:sigma=0.02,length=0.3,seed=3"), Terrain.rough(0.02, 0.3, 3)
+    np.testing.assert_array_equal(r1.heights, r2.heights)
+    assert np.asarray(r1.heights)[0] == 0.0 and np.asarray(r1.heights)[-1] == 0.0
+    assert 0.015 < np.std(np.asarray(r1.heights)[1:-1]) < 0.025
+
+
+# ------------------------------------------------------------------ the model
+
+def _flight_equilibrium(v, y_f0, p, s):
+    """A flight state in which every internal force is zero (leg at its flight length
+    `l0 - l0_des`, at the angle `phi_d`, no relative motion, upright trunk): trunk and
+    foot fall ballistically, moving forward at `v`."""
+    L = float(p.l0 - s.l0_des)
+    phi = float(p.phi0)
+    y_h = y_f0 + L * math.sin(phi)
+    x = np.zeros(10)
+    x[1] = y_h + float(p.d)
+    x[2] = L * math.cos(phi)
+    x[3] = y_f0
+    x[5] = x[7] = v
+    return x, phi
+
+
+@pytest.mark.parametrize("case", ["flat", "edge_then_low", "lands_before_edge",
+                                  "hits_step_up"])
+def test_ballistic_drop_hits_the_ground_at_the_analytic_time(case):
+    p, s = u.Params(), u.Setpoints()
+    g, v, y0 = float(p.g), 1.0, 0.3
+    x0, phi = _flight_equilibrium(v, y0, p, s)
+    x_f0 = x0[2]
+    t_flat = math.sqrt(2 * y0 / g)
+    if case == "flat":
+        tr, want_t, want_h = Terrain.flat(), t_flat, 0.0
+    elif case == "edge_then_low":  # the foot passes the edge high, lands 0.1 lower
+        tr = Terrain.step(x_f0 + 0.5 * v * t_flat, -0.1)
+        want_t, want_h = math.sqrt(2 * (y0 + 0.1) / g), -0.1
+    elif case == "lands_before_edge":  # the step down comes after the landing point
+        tr = Terrain.step(x_f0 + 1.5 * v * t_flat, -0.1)
+        want_t, want_h = t_flat, 0.0
+    else:  # a 0.2 m step up reached when the foot is below 0.2 m: it hits the face
+        t_e = 0.9 * t_flat
+        tr = Terrain.step(x_f0 + v * t_e, 0.2)
+        want_t, want_h = t_e, None
+    th = u.Thresholds(terrain=tr)
+    sim = u.simulate(x0, p, s, n_steps=1, phi_d0=phi, thresholds=th)
+    if want_h is None:
+        assert Result(int(sim.result)) == Result.FOOT_HIT_STEP
+        assert float(sim.t_end) == pytest.approx(want_t, abs=1e-9)
+        return
+    t_td = float(sim.touchdown.t[0])
+    assert t_td == pytest.approx(want_t, abs=1e-9)
+    np.testing.assert_allclose(np.asarray(sim.touchdown.state[0])[[2, 3]],
+                               [x_f0 + v * want_t, want_h], atol=1e-9)
+
+
+def test_zero_height_terrain_is_the_flat_model():
+    """The uneven-ground code (heights looked up, edge events) on pieces all at 0:
+    with its breakpoints beyond the run it gives the flat model's bits (the ground adds
+    no arithmetic to a run that meets no edge); with edges the foot passes, the same
+    events to solver tolerance (an edge ends a segment solve, and the solver restarts
+    there)."""
+    p, s, x0, phi = _gait()
+    a = event_list(u.simulate(x0, p, s, n_steps=4, phi_d0=phi))
+    far = Terrain(np.array([500.0, 600.0]), np.zeros(3))
+    b = event_list(u.simulate(x0, p, s, n_steps=4, phi_d0=phi,
+                              thresholds=u.Thresholds(terrain=far)))
+    for ea, eb in zip(a, b, strict=True):
+        assert ea[0] == eb[0] and ea[1] == eb[1]
+        np.testing.assert_array_equal(ea[2], eb[2])
+    crossed = Terrain(np.array([2.5, 6.0, 9.0]), np.zeros(4))
+    c = event_list(u.simulate(x0, p, s, n_steps=4, phi_d0=phi,
+                              thresholds=u.Thresholds(terrain=crossed)))
+    assert [e[0] for e in c] == [e[0] for e in a]
+    for ea, ec in zip(a, c, strict=True):
+        assert abs(ea[1] - ec[1]) <= TOL
+        np.testing.assert_allclose(ea[2], ec[2], rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("name,tr,n_steps", [
+    ("step-down", Terrain.step(3.0, -0.05), 4),
+    ("step-up", Terrain.step(3.0, 0.03), 4),
+    ("rough", Terrain.rough(0.005, 0.4, seed=1, start=1.0, end=9.0), 3),
+    ("rough-fall", Terrain.rough(0.02, 0.3, seed=3, start=1.0, end=9.0), 3),
+])
+def test_matches_scipy_reference_on_uneven_ground(name, tr, n_steps):
+    p, s, x0, phi = _gait()
+    sim = u.simulate(x0, p, s, n_steps=n_steps, phi_d0=phi,
+                     thresholds=u.Thresholds(terrain=tr))
+    ref, ref_result = simulate_ref(x0, _ref_params(p, s), n_steps, phi_d0=phi,
+                                   ground=(np.asarray(tr.breaks), np.asarray(tr.heights)))
+    got = event_list(sim)
+    assert Result(int(sim.result)).label == ref_result
+    assert [e[0] for e in got] == [e[0] for e in ref]
+    assert len(got) >= 3
+    for (kind, t, x, pd), (_, tr_, xr, pdr) in zip(got, ref, strict=True):
+        assert abs(t - tr_) <= TOL, (kind, t, tr_)
+        np.testing.assert_allclose(x, xr, rtol=0, atol=TOL, err_msg=kind)
+        assert abs(pd - pdr) <= TOL
+    # touchdowns stand on the ground under the foot
+    for kind, _, x, _ in got:
+        if kind == "touchdown":
+            assert x[3] == pytest.approx(float(T.height(tr, x[2])), abs=1e-9)
+
+
+def test_engine_matches_simulate_on_uneven_ground():
+    """The sweep engine (its own stepping and event location) on one terrain per row:
+    steps and codes as `simulate`, last apex within solver tolerance."""
+    from ultmodel_jax.sweep import run_starts
+
+    p, s, x0, phi = _gait()
+    terrains = [Terrain.step(3.0, dh) for dh in (-0.05, 0.0, 0.03, 0.15)]
+    rows = Terrain(np.stack([np.asarray(t.breaks) for t in terrains]),
+                   np.stack([np.asarray(t.heights) for t in terrains]))
+    n = len(terrains)
+    out, _ = run_starts(p, s, u.Thresholds(terrain=rows), np.repeat(x0[None], n, 0), phi,
+                        n_steps=5, lanes=4)
+    for i, tr in enumerate(terrains):
+        sim = u.simulate(x0, p, s, n_steps=5, phi_d0=phi,
+                         thresholds=u.Thresholds(terrain=tr))
+        assert int(out["steps"][i]) == int(sim.steps_completed), i
+        assert int(out["result"][i]) == int(sim.result), i
+        k = int(sim.steps_completed) - 1
+        if k >= 0:
+            np.testing.assert_allclose(out["apex_x"][i], np.asarray(sim.apex.state[k]),
+                                       rtol=0, atol=2e-6)
+
+
+def test_return_map_jacobian_through_a_touchdown_on_a_step():
+    """The apex map from `x_c = 0` over a step down that the foot lands beyond: its
+    Jacobian by forward-mode AD (edge event, touchdown on the lower piece) equals
+    central differences, with respect to the apex point and to the step's height."""
+    p, s, _, _ = _gait()
+    z0 = jnp.asarray(PRESET.z)
+    breaks = jnp.asarray([1.0])
+
+    def f(z, dh):
+        th = u.Thresholds(terrain=Terrain(breaks, jnp.stack([0.0 * dh, dh])))
+        m = apex_map(z, p, s, th)
+        return m.z, m.result, m.x
+
+    z1, res, x1 = f(z0, -0.05)
+    assert int(res) == 0
+    # the foot landed on the lower piece, beyond the edge
+    td_x = np.asarray(apex_map(z0, p, s, u.Thresholds(terrain=Terrain.step(1.0, -0.05)))
+                      .x_liftoff)
+    assert td_x[2] > 1.0 and td_x[3] == pytest.approx(-0.05, abs=1e-9)
+    jz, jh = jax.jacfwd(lambda z, dh: f(z, dh)[0], argnums=(0, 1))(z0, -0.05)
+    eps = 1e-6
+    fd_z = np.stack([(np.asarray(f(z0.at[i].add(eps), -0.05)[0])
+                      - np.asarray(f(z0.at[i].add(-eps), -0.05)[0])) / (2 * eps)
+                     for i in range(9)], axis=1)
+    fd_h = (np.asarray(f(z0, -0.05 + eps)[0])
+            - np.asarray(f(z0, -0.05 - eps)[0])) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(jz), fd_z, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jh), fd_h, rtol=1e-4, atol=1e-6)
+    assert np.abs(np.asarray(jh)).max() > 0.1  # the height matters: not a vacuous check
+
+
+# ------------------------------------------------------------------ the command line
+
+def test_cli_terrain(tmp_path, capsys):
+    from helpers import run_cli, strict_json
+
+    code, _, err = run_cli(["simulate", "--terrain", "step:x=1"], capsys)
+    assert code == 2 and "--terrain: terrain step: missing dh" in err
+    code, out, _ = run_cli(["simulate", "--preset", "upright_5.0_0.087", "--xd-des", "5",
+                            "--l0-des", "0.087", "--steps", "3", "--terrain",
+                            "step:x=3,dh=-0.05", "--json"], capsys)
+    assert code == 0
+    d = strict_json(out)
+    assert d["terrain"] == {"breaks": [3.0], "heights": [0.0, -0.05]}
+    tds = [e["state"] for e in d["events"] if e["kind"] == "touchdown"]
+    assert [round(x[3], 9) for x in tds] == [0.0 if x[2] < 3.0 else -0.05 for x in tds]
+    assert any(x[2] > 3.0 for x in tds)
+    nc = str(tmp_path / "s.nc")
+    code, out, _ = run_cli(["sweep", "--xd-des", "4.8:5.2:2", "--l0-des", "0.087",
+                            "--preset", "upright_5.0_0.087", "--terrain",
+                            "step:x=3,dh=-0.05", "--steps", "3", "--lanes", "4",
+                            "--out", nc, "--json"], capsys)
+    assert code == 0
+    from ultmodel_jax.sweep import open_sweep
+
+    ds = open_sweep(nc)
+    assert '"breaks": [3.0]' in ds.attrs["terrain"]
+    assert '"terrain"' in ds.attrs["config"]

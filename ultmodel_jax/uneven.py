@@ -1,0 +1,190 @@
+"""Robustness of a gait on uneven ground (docs/uneven.md), on the sweep engine.
+
+A gait is given by its cycle's apex point `z` (apex section, `return_maps.SECTIONS`)
+with its parameters and set-points; every run starts at that apex with `x_c = 0` on
+flat ground at 0 and meets the terrain ahead:
+
+- `max_step`: the largest step down (or up) the gait survives for `n_steps` steps.
+  The step's edge is put halfway between the foot's position at the apex and at the
+  cycle's touchdown (`edge_position`), so that the foot passes it on its way down
+  and (for a step down) lands on the new level. Batched bisection: each round runs
+  `points` heights at once; the answer is the largest height such that it and every
+  smaller height tried survived (the bracket up to the first fall is reported with
+  the fall's code).
+- `rough_survival`: the fraction of `seeds` rough grounds (`Terrain.rough`, pieces of
+  `length` m at N(0, sigma^2) heights, from the same edge position on) on which the
+  gait survives `n_steps` steps, with a Wilson score interval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .params import Params, Setpoints, Thresholds
+from .results import Result
+from .terrain import Terrain
+
+STEP_MAX = 0.3  # m, the largest step height `max_step` tries by default
+
+
+def _cycle_geometry(z, params, setpoints, thresholds, opts):
+    """`(x_f at the first touchdown, step length)` of one step from the apex `z` on
+    flat ground (`simulate`)."""
+    import jax.numpy as jnp
+
+    from .return_maps import apex_to_state
+    from .simulation import simulate
+
+    x0, phi = apex_to_state(jnp.asarray(z, jnp.float64))
+    flat = dataclasses.replace(thresholds, terrain=Terrain.flat())
+    sim = simulate(x0, params, setpoints, n_steps=1, phi_d0=phi, thresholds=flat,
+                   opts=opts)
+    if int(sim.result) != Result.COMPLETED or not bool(sim.apex.valid[0]):
+        raise ValueError(f"the gait does not complete a step from its apex on flat ground "
+                         f"({Result(int(sim.result)).label}); give a cycle's apex point")
+    return float(sim.touchdown.state[0, 2]), float(sim.apex.state[0, 0])
+
+
+def edge_position(z, params: Params, setpoints: Setpoints,
+                  thresholds: Thresholds | None = None, opts=None) -> float:
+    """The x (m) of the edge `max_step` and `rough_survival` put ahead of the apex:
+    halfway between the foot at the apex (`x_c = 0`) and at the cycle's touchdown."""
+    thresholds = Thresholds() if thresholds is None else thresholds
+    x_td, _ = _cycle_geometry(z, params, setpoints, thresholds, opts)
+    return 0.5 * (float(np.asarray(z)[1]) + x_td)
+
+
+def _survive(z, params, setpoints, thresholds, terrains, n_steps, lanes, opts):
+    """Run the apex start on each terrain of `terrains` (same number of breakpoints)
+    on the engine; returns `(steps, result codes)`."""
+    import jax.numpy as jnp
+
+    from .return_maps import apex_to_state
+    from .sweep import run_starts
+
+    x0, phi = apex_to_state(jnp.asarray(z, jnp.float64))
+    rows = Terrain(np.stack([np.asarray(t.breaks) for t in terrains]),
+                   np.stack([np.asarray(t.heights) for t in terrains]))
+    th = dataclasses.replace(thresholds, terrain=rows)
+    n = len(terrains)
+    res, _ = run_starts(params, setpoints, th, np.repeat(np.asarray(x0)[None], n, 0),
+                        float(phi), n_steps=n_steps, opts=opts, lanes=lanes)
+    return res["steps"], res["result"]
+
+
+def max_step(z, params: Params, setpoints: Setpoints,
+             thresholds: Thresholds | None = None, *, up: bool = False,
+             n_steps: int = 100, max_height: float = STEP_MAX, points: int = 15,
+             rounds: int = 2, lanes: int = 64, opts=None) -> dict:
+    """The largest step down (`up=False`) or up the gait at apex `z` survives for
+    `n_steps` steps (module docstring). Returns `{"height": m, "bracket": [survived,
+    first fall], "first_fall": code label or None, "edge_x": m, "at_limit": True if
+    no height up to `max_height` fell, "tested": {height: steps}}`. The engine's
+    solver is `opts` (default `sweep.DEFAULT_OPTS`). Resolution:
+    `max_height / (points + 1)**rounds` (about 1.2 mm by default)."""
+    thresholds = Thresholds() if thresholds is None else thresholds
+    for name, v, ok in (("points", points, isinstance(points, int) and points >= 1),
+                        ("rounds", rounds, isinstance(rounds, int) and rounds >= 1),
+                        ("max_height", max_height, max_height > 0),
+                        ("n_steps", n_steps, isinstance(n_steps, int) and n_steps >= 1)):
+        if not ok:
+            want = "> 0" if name == "max_height" else "an int >= 1"
+            raise ValueError(f"max_step: {name} must be {want}, got {v!r}")
+    x_e = edge_position(z, params, setpoints, thresholds, opts)
+    sign = 1.0 if up else -1.0
+    lo, hi = 0.0, float(max_height)
+    tested, first = {}, None
+    at_limit = False
+    for r in range(rounds):
+        hs = np.linspace(lo, hi, points + 1)[(0 if r == 0 else 1):]
+        steps, codes = _survive(z, params, setpoints, thresholds,
+                                [Terrain.step(x_e, sign * h) for h in hs], n_steps,
+                                lanes, opts)
+        tested.update({float(h): int(s) for h, s in zip(hs, steps, strict=True)})
+        ok = steps >= n_steps
+        if r == 0 and not ok[0]:
+            return {"height": 0.0, "bracket": [0.0, 0.0], "edge_x": x_e,
+                    "first_fall": Result(int(codes[0])).label, "at_limit": False,
+                    "tested": tested, "flat_falls": True}
+        fails = np.nonzero(~ok)[0]
+        if len(fails) == 0:
+            lo, at_limit = hi, True
+            break
+        f = int(fails[0])
+        first = Result(int(codes[f])).label
+        lo, hi = (float(hs[f - 1]) if f > 0 else lo), float(hs[f])
+    return {"height": lo, "bracket": [lo, hi if not at_limit else lo], "edge_x": x_e,
+            "first_fall": None if at_limit else first, "at_limit": at_limit,
+            "tested": tested, "flat_falls": False}
+
+
+def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion `k / n`."""
+    from statistics import NormalDist
+
+    if n <= 0:
+        raise ValueError(f"wilson_interval: n must be >= 1, got {n}")
+    zq = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p = k / n
+    den = 1 + zq * zq / n
+    mid = (p + zq * zq / (2 * n)) / den
+    half = zq * math.sqrt(p * (1 - p) / n + zq * zq / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def pad(terrain: Terrain, n: int) -> Terrain:
+    """The terrain with `n` breakpoints: extra ones 1 m apart past its last one, each
+    at the last height (the ground does not change; they only fix the program's
+    shape)."""
+    b, h = np.asarray(terrain.breaks), np.asarray(terrain.heights)
+    if len(b) > n:
+        raise ValueError(f"pad: the terrain has {len(b)} breakpoints, more than {n}")
+    last = b[-1] if len(b) else 0.0
+    extra = last + 1.0 + np.arange(n - len(b))
+    return Terrain(np.concatenate([b, extra]),
+                   np.concatenate([h, np.full(n - len(b), h[-1])]))
+
+
+def rough_survival(z, params: Params, setpoints: Setpoints, sigma: float, *,
+                   length: float = 0.3, seeds: int = 200, first_seed: int = 0,
+                   n_steps: int = 100, thresholds: Thresholds | None = None,
+                   lanes: int = 64, confidence: float = 0.95, opts=None) -> dict:
+    """The survival probability of the gait at apex `z` over `n_steps` steps on rough
+    ground of roughness `sigma` (m) and piece length `length` (m), estimated on
+    `seeds` grounds (seeds `first_seed, first_seed + 1, ...`), with its Wilson
+    interval at `confidence`. The rough part starts at `edge_position` and runs for
+    `n_steps + 2` step lengths and a quarter more; the terrains are padded to a
+    power-of-two number of breakpoints (shared compiled programs)."""
+    thresholds = Thresholds() if thresholds is None else thresholds
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ValueError(f"rough_survival: seeds must be an int >= 1, got {seeds!r}")
+    if not (0.0 < confidence < 1.0):
+        raise ValueError(f"rough_survival: confidence must be in (0, 1), got {confidence}")
+    x_td, step_len = _cycle_geometry(z, params, setpoints, thresholds, opts)
+    x_e = 0.5 * (float(np.asarray(z)[1]) + x_td)
+    end = x_e + 1.25 * (n_steps + 2) * max(step_len, 0.1)
+    ts = [Terrain.rough(float(sigma), float(length), first_seed + i, start=x_e, end=end)
+          for i in range(seeds)]
+    n_b = max(t.n_breaks for t in ts)
+    size = 1 << int(math.ceil(math.log2(n_b)))
+    ts = [pad(t, size) for t in ts]
+    steps, codes = _survive(z, params, setpoints, thresholds, ts, n_steps, lanes, opts)
+    ok = steps >= n_steps
+    k = int(ok.sum())
+    lo, hi = wilson_interval(k, seeds, confidence)
+    falls = {}
+    for c in codes[~ok]:
+        lab = Result(int(c)).label
+        falls[lab] = falls.get(lab, 0) + 1
+    return {"sigma": float(sigma), "length": float(length), "seeds": seeds,
+            "first_seed": first_seed, "survived": k, "probability": k / seeds,
+            "interval": [lo, hi], "confidence": confidence, "falls": falls,
+            "edge_x": x_e, "end_x": end, "breakpoints": size,
+            "median_steps": float(np.median(steps))}
+
+
+__all__ = ["STEP_MAX", "edge_position", "max_step", "pad", "rough_survival",
+           "wilson_interval"]
