@@ -277,3 +277,84 @@ def test_cli_terrain(tmp_path, capsys):
     ds = open_sweep(nc)
     assert '"breaks": [3.0]' in ds.attrs["terrain"]
     assert '"terrain"' in ds.attrs["config"]
+
+
+# ------------------------------------------------------------------ sweeps and robustness
+
+def test_sweep_over_step_axes_matches_simulate_per_cell():
+    p, s, x0, phi = _gait()
+    ds, _ = u.steps_to_fall({"step_dh": "-0.1:0.1:3", "step_x": "1.0,2.0"}, p, s,
+                            state=x0, phi_d0=phi, n_steps=5, lanes=4,
+                            terrain="step:x=1,dh=0")
+    assert ds.steps_to_fall.dims == ("step_dh", "step_x")
+    assert ds.step_dh.attrs["units"] == "m"
+    for i, dh in enumerate(ds.step_dh.values):
+        for j, x in enumerate(ds.step_x.values):
+            sim = u.simulate(x0, p, s, n_steps=5, phi_d0=phi,
+                             thresholds=u.Thresholds(terrain=Terrain.step(x, dh)))
+            assert int(ds.steps_to_fall[i, j]) == int(sim.steps_completed), (dh, x)
+            assert int(ds.result[i, j]) == int(sim.result), (dh, x)
+    # a 10 cm step up just past the first touchdown point: the foot hits its face
+    assert Result(int(ds.result.sel(step_dh=0.1, step_x=2.0))) == Result.FOOT_HIT_STEP
+
+
+@pytest.mark.parametrize("axes,terrain,fragment", [
+    ({"step_dh": "-0.1:0.1:3"}, None, "needs a step terrain"),
+    ({"rough_sigma": "0:0.02:3"}, "step:x=1,dh=0", "needs a rough terrain"),
+    ({"rough_seed": "0.5,1"}, "rough:sigma=0.01,length=0.3", "integers >= 0"),
+    ({"rough_sigma": "-0.1,0.1"}, "rough:sigma=0.01,length=0.3", "sigma must be >= 0"),
+])
+def test_bad_terrain_axes_are_clear_errors(axes, terrain, fragment):
+    from ultmodel_jax.sweep import make_spec
+
+    with pytest.raises(ValueError, match=fragment):
+        make_spec(axes, terrain=terrain)
+
+
+def test_wilson_interval():
+    from ultmodel_jax.uneven import wilson_interval
+
+    lo, hi = wilson_interval(0, 200)
+    z2 = 1.959963984540054 ** 2
+    assert lo == 0.0 and hi == pytest.approx(z2 / (200 + z2), rel=1e-12)
+    lo, hi = wilson_interval(200, 200)
+    assert hi == 1.0 and lo == pytest.approx(200 / (200 + z2), rel=1e-12)
+    lo, hi = wilson_interval(50, 100)
+    assert (lo + hi) / 2 == pytest.approx(0.5) and 0.40 < lo < 0.41
+
+
+def test_max_step_brackets_the_first_fall():
+    """The batched bisection's answer survives and its bracket's upper end falls,
+    each checked by `simulate` on that step."""
+    from ultmodel_jax.uneven import max_step
+
+    p, s, x0, phi = _gait()
+    r = max_step(np.asarray(PRESET.z), p, s, up=True, n_steps=5, max_height=0.8,
+                 points=3, rounds=2, lanes=4)
+    assert not r["at_limit"] and r["bracket"][1] - r["bracket"][0] <= 0.8 / 3 / 4 + 1e-12
+    for h, survives in ((r["height"], True), (r["bracket"][1], False)):
+        sim = u.simulate(x0, p, s, n_steps=5, phi_d0=phi, thresholds=u.Thresholds(
+            terrain=Terrain.step(r["edge_x"], h)))
+        assert (int(sim.steps_completed) >= 5) == survives, (h, r)
+        if not survives:
+            assert Result(int(sim.result)).label == r["first_fall"]
+
+
+def test_rough_survival_counts_the_runs_that_survive():
+    from ultmodel_jax.uneven import pad, rough_survival
+
+    p, s, x0, phi = _gait()
+    r = rough_survival(np.asarray(PRESET.z), p, s, 0.01, length=0.5, seeds=4,
+                       n_steps=3, lanes=4)
+    assert r["seeds"] == 4 and 0 <= r["survived"] <= 4
+    lo, hi = r["interval"]
+    assert lo <= r["probability"] <= hi
+    survived = 0
+    for seed in range(4):
+        tr = pad(Terrain.rough(0.01, 0.5, seed, start=r["edge_x"], end=r["end_x"]),
+                 r["breakpoints"])
+        sim = u.simulate(x0, p, s, n_steps=3, phi_d0=phi,
+                         thresholds=u.Thresholds(terrain=tr))
+        survived += int(sim.steps_completed) >= 3
+    assert survived == r["survived"]
+    assert sum(r["falls"].values()) == 4 - r["survived"]

@@ -422,7 +422,7 @@ def cmd_sweep(args):
                                lanes=args.lanes, chunk_per_device=args.chunk,
                                save_every=args.save_every,
                                progress=not args.no_progress and not args.json,
-                               opts=opts, schedule=schedule)
+                               opts=opts, schedule=schedule, terrain=args.terrain)
     except ValueError as e:
         raise CLIError(str(e)) from None
     sf = ds.steps_to_fall.values
@@ -450,7 +450,8 @@ def _check_same_sweep(out, axes, p, s, t, args, state, opts, schedule=None):
     from .sweep import make_spec, open_sweep
 
     spec = make_spec(axes, p, s, t, start=args.start or "upright", state=state,
-                     n_steps=args.steps, opts=opts, phi_d0=args.phi_d, schedule=schedule)
+                     n_steps=args.steps, opts=opts, phi_d0=args.phi_d, schedule=schedule,
+                     terrain=args.terrain)
     try:
         old = open_sweep(out).attrs.get("config")
     except ValueError:
@@ -604,13 +605,21 @@ def cmd_uneven(args):
     from . import uneven
     from .cycles import find_limit_cycle
 
+    if args.preset is not None and args.z0 is None:
+        from .presets import get
+
+        try:
+            pr = get(args.preset)
+        except ValueError as e:
+            raise CLIError(f"--preset: {e}") from None
+        # the preset's cycle, at its certified set-point unless one is given
+        args.xd_des = pr.setpoint[0] if args.xd_des is None else args.xd_des
+        args.l0_des = pr.setpoint[1] if args.l0_des is None else args.l0_des
     p, s, t = _model(args)
     if args.z0 is not None:
         z0 = _z0(args)
     elif args.preset is not None:
-        from .presets import get
-
-        z0 = np.asarray(get(args.preset).z, float)
+        z0 = np.asarray(pr.z, float)
     else:
         raise CLIError("uneven: give the gait: --preset NAME (its cycle) or --z0 "
                        "(an apex point near a cycle)")
@@ -906,7 +915,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="l0_des axis (m), default 0:0.2:21")
     sw.add_argument("--axis", action="append", default=[], metavar="NAME=SPEC",
                     help="another axis (repeatable): any parameter, set-point, "
-                         "threshold, a start offset d_<state> (e.g. d_y_c), or phi_d0")
+                         "threshold, a start offset d_<state> (e.g. d_y_c), phi_d0, or "
+                         "a terrain axis step_x, step_dh (with --terrain step:...), "
+                         "rough_sigma, rough_seed (with --terrain rough:...)")
     _preset_opt(sw)
     _terrain_opt(sw)
     sw.add_argument("--schedule", default=None, metavar="ATLAS.nc",

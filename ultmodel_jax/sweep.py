@@ -69,16 +69,18 @@ from .solver import SolverOptions
 from .starts import PAPER_STATES, START_NAMES, upright_state
 from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E402, F401
 from .sweep_store import _Progress, _touch, _wait_for  # noqa: E402
+from .terrain import AXES as TERRAIN_AXES
 from .terrain import broadcast as broadcast_terrain
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
-SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",)
+SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",) + tuple(TERRAIN_AXES)
 UNITS = {
     "m_c": "kg", "m_f": "kg", "J": "kg m^2", "d": "m", "l0": "m", "k": "N/m",
     "g": "m/s^2", "c": "Nm/rad", "b": "Nms/rad", "phi0": "rad", "K": "rad/(m/s)",
     "d_vpp": "m", "delta": "rad", "b_leg": "N s/m", "xd_c_des": "m/s", "l0_des": "m",
     "y_c_min": "m", "theta_max": "rad", "t_phase_max": "s", "t_phase_min": "s",
-    "phi_d0": "rad",
+    "phi_d0": "rad", "step_x": "m", "step_dh": "m", "rough_sigma": "m",
+    "rough_seed": "1",
     **{f"d_{n}": u for n, u in zip(STATE_NAMES, ["m", "m", "m", "m", "rad", "m/s", "m/s",
                                                  "m/s", "m/s", "rad/s"], strict=True)},
 }
@@ -143,6 +145,8 @@ class SweepSpec:
     # a gain schedule: (atlas file, gains per cell (n_cells, 7) in schedule.GAINS
     # order, NaN where the cell's set-point is outside the certified region)
     schedule: tuple | None = None
+    # the terrain family of the terrain axes (`terrain.family`, as sorted items)
+    terrain_family: tuple | None = None
 
     @property
     def shape(self):
@@ -164,6 +168,8 @@ class SweepSpec:
             "solver": self.opts.describe(),
         } | ({} if self.thresholds.terrain.is_flat else {
             "terrain": self.thresholds.terrain.as_json()}
+        ) | ({} if self.terrain_family is None else {
+            "terrain_family": dict(self.terrain_family)}
         ) | ({} if self.schedule is None else {"schedule": {
             "atlas": self.schedule[0], "gains_sha256": hashlib.sha256(
                 np.ascontiguousarray(self.schedule[1]).tobytes()).hexdigest()}})
@@ -178,10 +184,16 @@ class SweepSpec:
 
 def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright",
               state=None, n_steps=100, opts=None, phi_d0=None,
-              schedule=None) -> SweepSpec:
+              schedule=None, terrain=None) -> SweepSpec:
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
+    fam = None
+    if terrain is not None:  # a terrain's text form (or `terrain.family` dict)
+        from .terrain import build, family
+
+        fam = family(terrain) if isinstance(terrain, str) else dict(terrain)
+        thresholds = dataclasses.replace(thresholds, terrain=build(fam))
     opts = DEFAULT_OPTS if opts is None else opts
     if not isinstance(opts, SolverOptions):
         raise ValueError(f"opts must be a SolverOptions, got {type(opts).__name__}")
@@ -216,8 +228,27 @@ def make_spec(axes, params=None, setpoints=None, thresholds=None, start="upright
         phi_d0 = float(phi_d0)
         if not np.isfinite(phi_d0):
             raise ValueError("phi_d0 must be finite")
+    t_axes = [(n, v) for n, v in parsed if n in TERRAIN_AXES]
+    if t_axes:
+        from .terrain import build
+
+        for name, values in t_axes:
+            kind, key = TERRAIN_AXES[name]
+            if fam is None or fam["kind"] != kind:
+                example = ("step:x=1.5,dh=0" if kind == "step"
+                           else "rough:sigma=0.02,length=0.3")
+                raise ValueError(f"axis {name!r} needs a {kind} terrain for its other "
+                                 f"values (terrain={example!r}, --terrain {example})")
+            if name == "rough_seed" and not np.all((values == np.round(values))
+                                                   & (values >= 0)):
+                raise ValueError(f"axis 'rough_seed' must hold integers >= 0, got "
+                                 f"{values.tolist()}")
+            for v in (values[0], values[-1]):
+                build(fam | {key: float(v)})  # a clear error for a bad value
     spec = SweepSpec(tuple(parsed), params, setpoints, thresholds, start, state,
-                     phi_d0, int(n_steps), opts)
+                     phi_d0, int(n_steps), opts,
+                     terrain_family=None if fam is None or not t_axes
+                     else tuple(sorted(fam.items())))
     if schedule is not None:
         spec = dataclasses.replace(spec, schedule=_schedule_gains(spec, schedule))
     return spec
@@ -277,6 +308,17 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
         p = dataclasses.replace(p, **{n: g[:, i] for i, n in enumerate(GAINS)})
     s = build(spec.setpoints, SETPOINT_NAMES)
     th = build(spec.thresholds, THRESHOLD_NAMES)
+    t_names = [name for name in values if name in TERRAIN_AXES]
+    if t_names:  # one terrain per cell, from the family and the cell's axis values
+        from .terrain import Terrain
+        from .terrain import build as build_terrain
+
+        fam = dict(spec.terrain_family)
+        ts = [build_terrain(fam | {TERRAIN_AXES[a][1]: float(values[a][i])
+                                   for a in t_names}) for i in range(n)]
+        th = dataclasses.replace(th, terrain=Terrain(
+            np.stack([np.asarray(t.breaks) for t in ts]),
+            np.stack([np.asarray(t.heights) for t in ts])))
     if spec.start == "upright":
         x0 = np.zeros((n, 10))
     else:
@@ -399,9 +441,14 @@ def steps_to_fall(
     devices: Sequence | None = None,
     stop=None,
     schedule=None,
+    terrain=None,
 ):
     """Steps-to-fall map over the grid `axes` (`{name: values or "START:STOP:NUM"}`;
-    names: any parameter, set-point or threshold, `d_<state>` start offsets, `phi_d0`).
+    names: any parameter, set-point or threshold, `d_<state>` start offsets, `phi_d0`,
+    and the terrain axes `step_x`, `step_dh` (with `terrain="step:x=..,dh=.."`, the
+    other value) and `rough_sigma`, `rough_seed` (with `terrain="rough:..."`).
+    `terrain`: the ground of every cell (its text form, `terrain.parse`; replaces
+    `thresholds.terrain`), the family the terrain axes vary.
 
     Returns `(xarray.Dataset, SweepStats)`. With `out`, finished cells are saved to
     `out + ".parts"` every `save_every` seconds and every `chunk_per_device` cells per
@@ -413,7 +460,7 @@ def steps_to_fall(
     `schedule.GainSchedule`; every cell runs on the gains it gives at the cell's
     set-point, and cells outside its certified region are not run (`not_run`)."""
     spec = make_spec(axes, params, setpoints, thresholds, start, state, n_steps, opts,
-                     phi_d0, schedule)
+                     phi_d0, schedule, terrain)
     if not (isinstance(lanes, (int, np.integer)) and lanes >= 2):
         raise ValueError(f"lanes must be an int >= 2, got {lanes!r}")
     if chunk_per_device is not None and not (

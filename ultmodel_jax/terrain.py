@@ -195,40 +195,70 @@ def _kv(text: str, kind: str, allowed: dict) -> dict:
     return out
 
 
-def parse(text: str) -> Terrain:
-    """A terrain from its command-line form: `flat`, `step:x=1.5,dh=-0.1`,
-    `rough:sigma=0.02,length=0.3,seed=3[,start=1,end=200]`, or the path of a JSON
-    file `{"breaks": [...], "heights": [...]}`."""
+#: sweep axes over a terrain family: axis -> (family kind, its parameter)
+AXES = {"step_x": ("step", "x"), "step_dh": ("step", "dh"),
+        "rough_sigma": ("rough", "sigma"), "rough_seed": ("rough", "seed")}
+
+
+def family(text: str) -> dict:
+    """The family and parameters of a terrain's command-line form (see `parse`):
+    `{"kind": "flat"}`, `{"kind": "step", "x": .., "dh": ..}`, `{"kind": "rough",
+    "sigma": .., "length": .., "seed": .., "start": .., "end": ..}` or
+    `{"kind": "file", "path": ..}`."""
     text = text.strip()
     kind, _, rest = text.partition(":")
     if kind == "flat" and not rest:
-        return Terrain.flat()
+        return {"kind": "flat"}
     if kind == "step":
         kw = _kv(rest, "step", {"x": float, "dh": float})
         missing = [k for k in ("x", "dh") if k not in kw]
         if missing:
             raise ValueError(f"terrain step: missing {', '.join(missing)} (e.g. "
                              "step:x=1.5,dh=-0.1)")
-        tr = Terrain.step(kw["x"], kw["dh"])
-    elif kind == "rough":
+        return {"kind": "step"} | kw
+    if kind == "rough":
         kw = _kv(rest, "rough", {"sigma": float, "length": float, "seed": int,
                                  "start": float, "end": float})
         missing = [k for k in ("sigma", "length") if k not in kw]
         if missing:
             raise ValueError(f"terrain rough: missing {', '.join(missing)} (e.g. "
                              "rough:sigma=0.02,length=0.3,seed=3)")
-        tr = Terrain.rough(**kw)
-    elif os.path.exists(text):
+        return {"kind": "rough", "seed": 0, "start": 1.0, "end": 200.0} | kw
+    if os.path.exists(text):
+        return {"kind": "file", "path": text}
+    raise ValueError(f"terrain {text!r}: expected flat, step:x=..,dh=.., "
+                     "rough:sigma=..,length=..[,seed=..], or a JSON file")
+
+
+def build(fam: dict) -> Terrain:
+    """The terrain of a `family` description (validated)."""
+    kind = fam["kind"]
+    if kind == "flat":
+        return Terrain.flat()
+    if kind == "step":
+        tr = Terrain.step(fam["x"], fam["dh"])
+    elif kind == "rough":
+        seed = fam["seed"]
+        if not (float(seed) == int(seed) and int(seed) >= 0):
+            raise ValueError(f"terrain rough: seed must be an integer >= 0, got {seed}")
+        tr = Terrain.rough(fam["sigma"], fam["length"], int(seed), fam["start"],
+                           fam["end"])
+    else:
+        path = fam["path"]
         try:
-            with open(text) as f:
+            with open(path) as f:
                 data = json.load(f)
             tr = Terrain(np.asarray(data["breaks"], float),
                          np.asarray(data["heights"], float))
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"terrain file {text!r}: expected JSON "
+            raise ValueError(f"terrain file {path!r}: expected JSON "
                              f'{{"breaks": [...], "heights": [...]}} ({e})') from None
-    else:
-        raise ValueError(f"terrain {text!r}: expected flat, step:x=..,dh=.., "
-                         "rough:sigma=..,length=..[,seed=..], or a JSON file")
     validate(tr)
     return tr
+
+
+def parse(text: str) -> Terrain:
+    """A terrain from its command-line form: `flat`, `step:x=1.5,dh=-0.1`,
+    `rough:sigma=0.02,length=0.3,seed=3[,start=1,end=200]`, or the path of a JSON
+    file `{"breaks": [...], "heights": [...]}`."""
+    return build(family(text))

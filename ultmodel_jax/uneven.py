@@ -83,8 +83,8 @@ def max_step(z, params: Params, setpoints: Setpoints,
     `n_steps` steps (module docstring). Returns `{"height": m, "bracket": [survived,
     first fall], "first_fall": code label or None, "edge_x": m, "at_limit": True if
     no height up to `max_height` fell, "tested": {height: steps}}`. The engine's
-    solver is `opts` (default `sweep.DEFAULT_OPTS`). Resolution:
-    `max_height / (points + 1)**rounds` (about 1.2 mm by default)."""
+    solver is `opts` (default `sweep.DEFAULT_OPTS`). The bracket's width is at most
+    `max_height / points / (points + 1)**(rounds - 1)` (1.25 mm by default)."""
     thresholds = Thresholds() if thresholds is None else thresholds
     for name, v, ok in (("points", points, isinstance(points, int) and points >= 1),
                         ("rounds", rounds, isinstance(rounds, int) and rounds >= 1),
@@ -99,7 +99,10 @@ def max_step(z, params: Params, setpoints: Setpoints,
     tested, first = {}, None
     at_limit = False
     for r in range(rounds):
-        hs = np.linspace(lo, hi, points + 1)[(0 if r == 0 else 1):]
+        # round 0: 0 and `points` heights up to `max_height`; then `points` heights
+        # strictly inside the bracket (its upper end is known to fall)
+        hs = (np.linspace(lo, hi, points + 1) if r == 0
+              else np.linspace(lo, hi, points + 2)[1:-1])
         steps, codes = _survive(z, params, setpoints, thresholds,
                                 [Terrain.step(x_e, sign * h) for h in hs], n_steps,
                                 lanes, opts)
@@ -111,8 +114,11 @@ def max_step(z, params: Params, setpoints: Setpoints,
                     "tested": tested, "flat_falls": True}
         fails = np.nonzero(~ok)[0]
         if len(fails) == 0:
-            lo, at_limit = hi, True
-            break
+            if r == 0:
+                lo, at_limit = hi, True
+                break
+            lo = float(hs[-1])
+            continue
         f = int(fails[0])
         first = Result(int(codes[f])).label
         lo, hi = (float(hs[f - 1]) if f > 0 else lo), float(hs[f])
