@@ -18,6 +18,7 @@ nav:
   - Gain tuning: tuning.md
   - Gain presets: presets.md
   - The gait atlas: atlas.md
+  - Uneven ground: uneven.md
   - The paper's experiments: paper.md
   - Choosing a solver: solvers.md
   - Command line: cli.md

@@ -137,6 +137,8 @@ def main(argv=None):
         ax.annotate(f"median {m:.0f} steps", (x, y), textcoords="offset points",
                     xytext=(4, 6), fontsize=7)
     ax.set_xscale("log")
+    ax.set_xticks(sg, [f"{v:g}" for v in sg])
+    ax.minorticks_off()
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("roughness sigma (cm)")
     ax.set_ylabel(f"P(survive {a.steps} steps)")

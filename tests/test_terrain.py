@@ -20,6 +20,9 @@ from ultmodel_jax.return_maps import apex_map, apex_to_state
 from ultmodel_jax.terrain import Terrain
 
 TOL = 1e-7  # as tests/test_reference.py: event times and states, absolute
+# Steps of every run (one compiled simulate program per terrain shape, shared by the
+# tests; `n_steps` is a static argument of `simulate`)
+N = 4
 
 PRESET = presets.get("upright_5.0_0.087")
 
@@ -136,7 +139,8 @@ def test_ballistic_drop_hits_the_ground_at_the_analytic_time(case):
         tr = Terrain.step(x_f0 + v * t_e, 0.2)
         want_t, want_h = t_e, None
     th = u.Thresholds(terrain=tr)
-    sim = u.simulate(x0, p, s, n_steps=1, phi_d0=phi, thresholds=th)
+    # 4 steps (only the first touchdown is checked): the program of the other tests
+    sim = u.simulate(x0, p, s, n_steps=N, phi_d0=phi, thresholds=th)
     if want_h is None:
         assert Result(int(sim.result)) == Result.FOOT_HIT_STEP
         assert float(sim.t_end) == pytest.approx(want_t, abs=1e-9)
@@ -154,15 +158,15 @@ def test_zero_height_terrain_is_the_flat_model():
     events to solver tolerance (an edge ends a segment solve, and the solver restarts
     there)."""
     p, s, x0, phi = _gait()
-    a = event_list(u.simulate(x0, p, s, n_steps=4, phi_d0=phi))
-    far = Terrain(np.array([500.0, 600.0]), np.zeros(3))
-    b = event_list(u.simulate(x0, p, s, n_steps=4, phi_d0=phi,
+    a = event_list(u.simulate(x0, p, s, n_steps=N, phi_d0=phi))
+    far = Terrain(np.array([500.0]), np.zeros(2))
+    b = event_list(u.simulate(x0, p, s, n_steps=N, phi_d0=phi,
                               thresholds=u.Thresholds(terrain=far)))
     for ea, eb in zip(a, b, strict=True):
         assert ea[0] == eb[0] and ea[1] == eb[1]
         np.testing.assert_array_equal(ea[2], eb[2])
-    crossed = Terrain(np.array([2.5, 6.0, 9.0]), np.zeros(4))
-    c = event_list(u.simulate(x0, p, s, n_steps=4, phi_d0=phi,
+    crossed = Terrain(np.array([2.5]), np.zeros(2))
+    c = event_list(u.simulate(x0, p, s, n_steps=N, phi_d0=phi,
                               thresholds=u.Thresholds(terrain=crossed)))
     assert [e[0] for e in c] == [e[0] for e in a]
     for ea, ec in zip(a, c, strict=True):
@@ -170,13 +174,14 @@ def test_zero_height_terrain_is_the_flat_model():
         np.testing.assert_allclose(ea[2], ec[2], rtol=0, atol=TOL)
 
 
-@pytest.mark.parametrize("name,tr,n_steps", [
-    ("step-down", Terrain.step(3.0, -0.05), 4),
-    ("step-up", Terrain.step(3.0, 0.03), 4),
-    ("rough", Terrain.rough(0.005, 0.4, seed=1, start=1.0, end=9.0), 3),
-    ("rough-fall", Terrain.rough(0.02, 0.3, seed=3, start=1.0, end=9.0), 3),
+@pytest.mark.parametrize("name,tr", [
+    ("step-down", Terrain.step(3.0, -0.05)),
+    ("step-up", Terrain.step(3.0, 0.03)),
+    ("rough", Terrain.rough(0.005, 0.3, seed=1, start=1.0, end=9.0)),
+    ("rough-fall", Terrain.rough(0.02, 0.3, seed=3, start=1.0, end=9.0)),
 ])
-def test_matches_scipy_reference_on_uneven_ground(name, tr, n_steps):
+def test_matches_scipy_reference_on_uneven_ground(name, tr):
+    n_steps = N
     p, s, x0, phi = _gait()
     sim = u.simulate(x0, p, s, n_steps=n_steps, phi_d0=phi,
                      thresholds=u.Thresholds(terrain=tr))
@@ -207,9 +212,9 @@ def test_engine_matches_simulate_on_uneven_ground():
                    np.stack([np.asarray(t.heights) for t in terrains]))
     n = len(terrains)
     out, _ = run_starts(p, s, u.Thresholds(terrain=rows), np.repeat(x0[None], n, 0), phi,
-                        n_steps=5, lanes=4)
+                        n_steps=N, lanes=4)
     for i, tr in enumerate(terrains):
-        sim = u.simulate(x0, p, s, n_steps=5, phi_d0=phi,
+        sim = u.simulate(x0, p, s, n_steps=N, phi_d0=phi,
                          thresholds=u.Thresholds(terrain=tr))
         assert int(out["steps"][i]) == int(sim.steps_completed), i
         assert int(out["result"][i]) == int(sim.result), i
@@ -258,7 +263,7 @@ def test_cli_terrain(tmp_path, capsys):
     code, _, err = run_cli(["simulate", "--terrain", "step:x=1"], capsys)
     assert code == 2 and "--terrain: terrain step: missing dh" in err
     code, out, _ = run_cli(["simulate", "--preset", "upright_5.0_0.087", "--xd-des", "5",
-                            "--l0-des", "0.087", "--steps", "3", "--terrain",
+                            "--l0-des", "0.087", "--steps", str(N), "--terrain",
                             "step:x=3,dh=-0.05", "--json"], capsys)
     assert code == 0
     d = strict_json(out)
@@ -269,7 +274,7 @@ def test_cli_terrain(tmp_path, capsys):
     nc = str(tmp_path / "s.nc")
     code, out, _ = run_cli(["sweep", "--xd-des", "4.8:5.2:2", "--l0-des", "0.087",
                             "--preset", "upright_5.0_0.087", "--terrain",
-                            "step:x=3,dh=-0.05", "--steps", "3", "--lanes", "4",
+                            "step:x=3,dh=-0.05", "--steps", str(N), "--lanes", "4",
                             "--out", nc, "--json"], capsys)
     assert code == 0
     from ultmodel_jax.sweep import open_sweep
@@ -284,13 +289,13 @@ def test_cli_terrain(tmp_path, capsys):
 def test_sweep_over_step_axes_matches_simulate_per_cell():
     p, s, x0, phi = _gait()
     ds, _ = u.steps_to_fall({"step_dh": "-0.1:0.1:3", "step_x": "1.0,2.0"}, p, s,
-                            state=x0, phi_d0=phi, n_steps=5, lanes=4,
+                            state=x0, phi_d0=phi, n_steps=N, lanes=4,
                             terrain="step:x=1,dh=0")
     assert ds.steps_to_fall.dims == ("step_dh", "step_x")
     assert ds.step_dh.attrs["units"] == "m"
     for i, dh in enumerate(ds.step_dh.values):
         for j, x in enumerate(ds.step_x.values):
-            sim = u.simulate(x0, p, s, n_steps=5, phi_d0=phi,
+            sim = u.simulate(x0, p, s, n_steps=N, phi_d0=phi,
                              thresholds=u.Thresholds(terrain=Terrain.step(x, dh)))
             assert int(ds.steps_to_fall[i, j]) == int(sim.steps_completed), (dh, x)
             assert int(ds.result[i, j]) == int(sim.result), (dh, x)
@@ -329,13 +334,13 @@ def test_max_step_brackets_the_first_fall():
     from ultmodel_jax.uneven import max_step
 
     p, s, x0, phi = _gait()
-    r = max_step(np.asarray(PRESET.z), p, s, up=True, n_steps=5, max_height=0.8,
+    r = max_step(np.asarray(PRESET.z), p, s, up=True, n_steps=N, max_height=0.8,
                  points=3, rounds=2, lanes=4)
     assert not r["at_limit"] and r["bracket"][1] - r["bracket"][0] <= 0.8 / 3 / 4 + 1e-12
     for h, survives in ((r["height"], True), (r["bracket"][1], False)):
-        sim = u.simulate(x0, p, s, n_steps=5, phi_d0=phi, thresholds=u.Thresholds(
+        sim = u.simulate(x0, p, s, n_steps=N, phi_d0=phi, thresholds=u.Thresholds(
             terrain=Terrain.step(r["edge_x"], h)))
-        assert (int(sim.steps_completed) >= 5) == survives, (h, r)
+        assert (int(sim.steps_completed) >= N) == survives, (h, r)
         if not survives:
             assert Result(int(sim.result)).label == r["first_fall"]
 
@@ -345,7 +350,7 @@ def test_rough_survival_counts_the_runs_that_survive():
 
     p, s, x0, phi = _gait()
     r = rough_survival(np.asarray(PRESET.z), p, s, 0.01, length=0.5, seeds=4,
-                       n_steps=3, lanes=4)
+                       n_steps=N, lanes=4)
     assert r["seeds"] == 4 and 0 <= r["survived"] <= 4
     lo, hi = r["interval"]
     assert lo <= r["probability"] <= hi
@@ -353,8 +358,8 @@ def test_rough_survival_counts_the_runs_that_survive():
     for seed in range(4):
         tr = pad(Terrain.rough(0.01, 0.5, seed, start=r["edge_x"], end=r["end_x"]),
                  r["breakpoints"])
-        sim = u.simulate(x0, p, s, n_steps=3, phi_d0=phi,
+        sim = u.simulate(x0, p, s, n_steps=N, phi_d0=phi,
                          thresholds=u.Thresholds(terrain=tr))
-        survived += int(sim.steps_completed) >= 3
+        survived += int(sim.steps_completed) >= N
     assert survived == r["survived"]
     assert sum(r["falls"].values()) == 4 - r["survived"]
