@@ -363,3 +363,17 @@ def test_rough_survival_counts_the_runs_that_survive():
         survived += int(sim.steps_completed) >= N
     assert survived == r["survived"]
     assert sum(r["falls"].values()) == 4 - r["survived"]
+
+
+@pytest.mark.parametrize("args,words", [
+    (["uneven", "--step-down"], "give the gait: --preset NAME"),
+    (["uneven", "--preset", "upright_5.0_0.087"], "at least one of --step-down"),
+    (["uneven", "--preset", "nope", "--step-up"], "--preset: unknown preset 'nope'"),
+    (["uneven", "--preset", "upright_5.0_0.087", "--step-up", "--steps", "0"],
+     "--steps must be >= 1"),
+])
+def test_cli_uneven_bad_input_is_a_clear_error(args, words, capsys):
+    from helpers import run_cli
+
+    code, _, err = run_cli(args, capsys)
+    assert code == 2 and words in err
