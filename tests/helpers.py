@@ -61,3 +61,20 @@ def execute_notebook(name, tmp_path, monkeypatch):
     # figures are shown inline (no backend forced by the package)
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {})
                for c in code for o in c.get("outputs", []))
+
+
+def assert_events_match(sim, ref, ref_result, tol):
+    """`simulate`'s run `sim` against a reference run (`reference_model.simulate_ref`:
+    its events and final result label): the same result, the same event sequence, and
+    every event's time, state and `phi_d` within `tol` (absolute). Returns the run's
+    events (`event_list`)."""
+    from ultmodel_jax.results import Result
+
+    got = event_list(sim)
+    assert Result(int(sim.result)).label == ref_result
+    assert [e[0] for e in got] == [e[0] for e in ref]
+    for (kind, t, x, pd), (_, tr, xr, pdr) in zip(got, ref, strict=True):
+        assert abs(t - tr) <= tol, (kind, t, tr)
+        np.testing.assert_allclose(x, xr, rtol=0, atol=tol, err_msg=kind)
+        assert abs(pd - pdr) <= tol
+    return got

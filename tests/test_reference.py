@@ -6,13 +6,11 @@ Tolerance: every event time and every event state component within 1e-7 (absolut
 and the same sequence of events and the same final result.
 """
 
-import numpy as np
 import pytest
-from helpers import MULTI_STEP_START, event_list
+from helpers import MULTI_STEP_START, assert_events_match
 from reference_model import RefParams, simulate_ref
 
 import ultmodel_jax as u
-from ultmodel_jax.results import Result
 
 TOL = 1e-7
 
@@ -34,15 +32,9 @@ def test_matches_scipy_reference(name, pk, sp, start):
     s = u.Setpoints(*sp)
     x0 = u.start_state(start, p, s) if isinstance(start, str) else start
     sim = u.simulate(x0, p, s, n_steps=10)
-    got = event_list(sim)
     ref, ref_result = simulate_ref(x0, RefParams(**pk, xd_c_des=sp[0], l0_des=sp[1]), 10)
-    assert Result(int(sim.result)).label == ref_result
-    assert [e[0] for e in got] == [e[0] for e in ref]
+    got = assert_events_match(sim, ref, ref_result, TOL)
     assert len(got) >= 2
-    for (kind, t, x, pd), (_, tr, xr, pdr) in zip(got, ref, strict=True):
-        assert abs(t - tr) <= TOL, (kind, t, tr)
-        np.testing.assert_allclose(x, xr, rtol=0, atol=TOL, err_msg=kind)
-        assert abs(pd - pdr) <= TOL
     n_td = sum(e[0] == "touchdown" for e in ref)
     assert int(sim.steps_completed) == max(n_td - 1, 0)
 

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import event_list
+from helpers import assert_events_match, event_list
 from reference_model import RefParams, simulate_ref
 
 import ultmodel_jax as u
@@ -187,14 +187,8 @@ def test_matches_scipy_reference_on_uneven_ground(name, tr):
                      thresholds=u.Thresholds(terrain=tr))
     ref, ref_result = simulate_ref(x0, _ref_params(p, s), n_steps, phi_d0=phi,
                                    ground=(np.asarray(tr.breaks), np.asarray(tr.heights)))
-    got = event_list(sim)
-    assert Result(int(sim.result)).label == ref_result
-    assert [e[0] for e in got] == [e[0] for e in ref]
+    got = assert_events_match(sim, ref, ref_result, TOL)
     assert len(got) >= 3
-    for (kind, t, x, pd), (_, tr_, xr, pdr) in zip(got, ref, strict=True):
-        assert abs(t - tr_) <= TOL, (kind, t, tr_)
-        np.testing.assert_allclose(x, xr, rtol=0, atol=TOL, err_msg=kind)
-        assert abs(pd - pdr) <= TOL
     # touchdowns stand on the ground under the foot
     for kind, _, x, _ in got:
         if kind == "touchdown":
@@ -208,8 +202,7 @@ def test_engine_matches_simulate_on_uneven_ground():
 
     p, s, x0, phi = _gait()
     terrains = [Terrain.step(3.0, dh) for dh in (-0.05, 0.0, 0.03, 0.15)]
-    rows = Terrain(np.stack([np.asarray(t.breaks) for t in terrains]),
-                   np.stack([np.asarray(t.heights) for t in terrains]))
+    rows = T.stack(terrains)
     n = len(terrains)
     out, _ = run_starts(p, s, u.Thresholds(terrain=rows), np.repeat(x0[None], n, 0), phi,
                         n_steps=N, lanes=4)

@@ -310,15 +310,13 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
     th = build(spec.thresholds, THRESHOLD_NAMES)
     t_names = [name for name in values if name in TERRAIN_AXES]
     if t_names:  # one terrain per cell, from the family and the cell's axis values
-        from .terrain import Terrain
         from .terrain import build as build_terrain
+        from .terrain import stack as stack_terrains
 
         fam = dict(spec.terrain_family)
-        ts = [build_terrain(fam | {TERRAIN_AXES[a][1]: float(values[a][i])
-                                   for a in t_names}) for i in range(n)]
-        th = dataclasses.replace(th, terrain=Terrain(
-            np.stack([np.asarray(t.breaks) for t in ts]),
-            np.stack([np.asarray(t.heights) for t in ts])))
+        th = dataclasses.replace(th, terrain=stack_terrains(
+            [build_terrain(fam | {TERRAIN_AXES[a][1]: float(values[a][i])
+                                  for a in t_names}) for i in range(n)]))
     if spec.start == "upright":
         x0 = np.zeros((n, 10))
     else:

@@ -124,6 +124,12 @@ def broadcast(terrain: Terrain, n: int) -> Terrain:
     return Terrain(np.broadcast_to(b, (n,) + b.shape), np.broadcast_to(h, (n,) + h.shape))
 
 
+def stack(terrains) -> Terrain:
+    """One terrain per row (a leading axis), from terrains with as many breakpoints."""
+    return Terrain(np.stack([np.asarray(t.breaks) for t in terrains]),
+                   np.stack([np.asarray(t.heights) for t in terrains]))
+
+
 # ------------------------------------------------------------------ evaluation
 # Written for one run (`breaks` (n,), `x` a scalar) and for the sweep engine's rows
 # (`breaks` (n, lanes), `x` (lanes,)) alike: the breakpoint axis is axis 0.
@@ -158,21 +164,25 @@ def height(terrain: Terrain, x):
     return height_of(terrain, index(terrain, x))
 
 
+def _edges(terrain: Terrain, i):
+    """`(left, right)`: the edges of ground piece `i` (`-+_FAR` where unbounded)."""
+    n = terrain.breaks.shape[0]
+    left = jnp.where(i > 0, _take(terrain.breaks, jnp.clip(i - 1, 0, n - 1)), -_FAR)
+    right = jnp.where(i < n, _take(terrain.breaks, jnp.clip(i, 0, n - 1)), _FAR)
+    return left, right
+
+
 def edge_distance(terrain: Terrain, i, x):
     """How far `x` is inside ground piece `i`: the distance to its nearer edge
     (positive inside; `_FAR`-sized where the piece is unbounded). Continuous in `x`:
     the edge event fires where it crosses 0 downwards."""
-    n = terrain.breaks.shape[0]
-    left = jnp.where(i > 0, _take(terrain.breaks, jnp.clip(i - 1, 0, n - 1)), -_FAR)
-    right = jnp.where(i < n, _take(terrain.breaks, jnp.clip(i, 0, n - 1)), _FAR)
+    left, right = _edges(terrain, i)
     return jnp.minimum(x - left, right - x)
 
 
 def crossed_index(terrain: Terrain, i, x):
     """The piece entered at an edge event of piece `i` at `x` (on the nearer edge)."""
-    n = terrain.breaks.shape[0]
-    left = jnp.where(i > 0, _take(terrain.breaks, jnp.clip(i - 1, 0, n - 1)), -_FAR)
-    right = jnp.where(i < n, _take(terrain.breaks, jnp.clip(i, 0, n - 1)), _FAR)
+    left, right = _edges(terrain, i)
     return jnp.where(x - left < right - x, i - 1, i + 1).astype(jnp.int32)
 
 

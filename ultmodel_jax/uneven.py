@@ -25,14 +25,14 @@ import numpy as np
 
 from .params import Params, Setpoints, Thresholds
 from .results import Result
-from .terrain import Terrain
+from .terrain import Terrain, stack
 
 STEP_MAX = 0.3  # m, the largest step height `max_step` tries by default
 
 
 def _cycle_geometry(z, params, setpoints, thresholds, opts):
-    """`(x_f at the first touchdown, step length)` of one step from the apex `z` on
-    flat ground (`simulate`)."""
+    """`(edge position, step length)` of one step from the apex `z` on flat ground
+    (`simulate`): the edge halfway between the foot at the apex and at touchdown."""
     import jax.numpy as jnp
 
     from .return_maps import apex_to_state
@@ -45,7 +45,8 @@ def _cycle_geometry(z, params, setpoints, thresholds, opts):
     if int(sim.result) != Result.COMPLETED or not bool(sim.apex.valid[0]):
         raise ValueError(f"the gait does not complete a step from its apex on flat ground "
                          f"({Result(int(sim.result)).label}); give a cycle's apex point")
-    return float(sim.touchdown.state[0, 2]), float(sim.apex.state[0, 0])
+    x_td = float(sim.touchdown.state[0, 2])
+    return 0.5 * (float(np.asarray(z)[1]) + x_td), float(sim.apex.state[0, 0])
 
 
 def edge_position(z, params: Params, setpoints: Setpoints,
@@ -53,8 +54,7 @@ def edge_position(z, params: Params, setpoints: Setpoints,
     """The x (m) of the edge `max_step` and `rough_survival` put ahead of the apex:
     halfway between the foot at the apex (`x_c = 0`) and at the cycle's touchdown."""
     thresholds = Thresholds() if thresholds is None else thresholds
-    x_td, _ = _cycle_geometry(z, params, setpoints, thresholds, opts)
-    return 0.5 * (float(np.asarray(z)[1]) + x_td)
+    return _cycle_geometry(z, params, setpoints, thresholds, opts)[0]
 
 
 def _survive(z, params, setpoints, thresholds, terrains, n_steps, lanes, opts):
@@ -66,9 +66,7 @@ def _survive(z, params, setpoints, thresholds, terrains, n_steps, lanes, opts):
     from .sweep import run_starts
 
     x0, phi = apex_to_state(jnp.asarray(z, jnp.float64))
-    rows = Terrain(np.stack([np.asarray(t.breaks) for t in terrains]),
-                   np.stack([np.asarray(t.heights) for t in terrains]))
-    th = dataclasses.replace(thresholds, terrain=rows)
+    th = dataclasses.replace(thresholds, terrain=stack(terrains))
     n = len(terrains)
     res, _ = run_starts(params, setpoints, th, np.repeat(np.asarray(x0)[None], n, 0),
                         float(phi), n_steps=n_steps, opts=opts, lanes=lanes)
@@ -169,8 +167,7 @@ def rough_survival(z, params: Params, setpoints: Setpoints, sigma: float, *,
         raise ValueError(f"rough_survival: seeds must be an int >= 1, got {seeds!r}")
     if not (0.0 < confidence < 1.0):
         raise ValueError(f"rough_survival: confidence must be in (0, 1), got {confidence}")
-    x_td, step_len = _cycle_geometry(z, params, setpoints, thresholds, opts)
-    x_e = 0.5 * (float(np.asarray(z)[1]) + x_td)
+    x_e, step_len = _cycle_geometry(z, params, setpoints, thresholds, opts)
     end = x_e + 1.25 * (n_steps + 2) * max(step_len, 0.1)
     ts = [Terrain.rough(float(sigma), float(length), first_seed + i, start=x_e, end=end)
           for i in range(seeds)]
