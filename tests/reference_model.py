@@ -244,3 +244,26 @@ def cycle_posture_ref(x0, p: RefParams, phi_d0, rtol=1e-12, atol=1e-12):
                 best = max(best, th[j])
         ext.append(sign * best)
     return total / t_end, ext[1], ext[0], t_end
+
+
+def cycle_rough_hits_ref(x0, p: RefParams, phi_d0, sigma, length, rtol=1e-12,
+                         atol=1e-12):
+    """The rough-ground prediction of `ultmodel_jax.uneven.map_rough_hits` over one
+    apex-to-apex return from the apex state `x0`: `(1/length) * integral of
+    Q(y_f / (sqrt(2) sigma)) |xd_f| dt`, by adaptive quadrature of the dense output
+    (stance pieces add 0: the foot is still)."""
+    from scipy.integrate import quad
+    from scipy.special import erfc
+
+    dense = []
+    events, _ = simulate_ref(x0, p, 1, phi_d0=phi_d0, rtol=rtol, atol=atol, dense=dense)
+    t_end = next(t for kind, t, _, _ in events if kind == "apex")
+    pieces = [(a, min(b, t_end), f) for a, b, f in dense if a < t_end]
+    scale = math.sqrt(2.0) * sigma
+
+    def rate(t, f):
+        y = f(t)
+        return 0.5 * erfc(y[3] / scale / math.sqrt(2.0)) * abs(y[7]) / length
+
+    return sum(quad(rate, a, b, args=(f,), epsabs=1e-13, epsrel=1e-12, limit=400)[0]
+               for a, b, f in pieces)

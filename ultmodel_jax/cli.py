@@ -591,7 +591,9 @@ def _objective(args):
     from .posture import PostureBand
     from .tuning import Objective
 
-    ob = Objective.parse(args.objective, perturbation=args.perturbation)
+    ob = Objective.parse(args.objective, perturbation=args.perturbation,
+                         step_height=args.step_height, rough_sigma=args.rough_sigma,
+                         rough_length=args.rough_length, rough_target=args.rough_target)
     if args.posture is None and args.posture_range is None:
         return ob
     try:
@@ -657,6 +659,9 @@ def cmd_uneven(args):
                                                  length=args.length, seeds=args.seeds,
                                                  n_steps=args.steps, thresholds=t,
                                                  lanes=args.lanes)
+            out["rough"]["prediction"] = uneven.rough_hits(
+                cyc.z, p, s, args.rough, length=args.length, n_steps=args.steps,
+                thresholds=t)
     except ValueError as e:
         raise CLIError(str(e)) from None
     if args.json:
@@ -677,6 +682,10 @@ def cmd_uneven(args):
               f"{r['survived']} of {r['seeds']} grounds survived {args.steps} steps "
               f"(p = {r['probability']:.3f}, {r['confidence']:.0%} interval "
               f"{lo:.3f} to {hi:.3f}); falls: {r['falls'] or 'none'}")
+        pr = r["prediction"]
+        print(f"  predicted from the cycle's foot path: {pr['hits_per_step']:.4g} edges "
+              f"hit per step, survival exp(-{args.steps} x that) = "
+              f"{pr['predicted_survival']:.3g}")
     return 0
 
 
@@ -751,6 +760,7 @@ def cmd_tune(args):
                         check_steps=args.check_steps, perturbation=args.perturbation,
                         iterations=args.iterations, max_iterations=args.max_iterations,
                         learning_rate=args.learning_rate,
+                        keep_certified=args.keep_certified,
                         target_radius=args.target_radius, progress=progress,
                         screen_progress=not args.json,
                         log=None if args.json else (lambda m: print(m, flush=True)))
@@ -785,6 +795,19 @@ def cmd_tune(args):
         if res.posture_before is not None and res.posture_after is not None:
             print(f"trunk inclination before: {_posture_text(res.posture_before)}")
             print(f"trunk inclination after:  {_posture_text(res.posture_after)}")
+        g0, g1 = out.get("ground_before"), out.get("ground_after")
+        if g0 is not None and g1 is not None:
+            if "step_contraction" in g0:
+                print(f"step down {100 * g0['step_height']:g} cm (raised apex), mean "
+                      f"log-contraction per hop: {g0['step_contraction']:.4f} -> "
+                      f"{g1['step_contraction']:.4f}")
+            if "rough_hits_per_step" in g0:
+                print(f"rough ground {100 * g0['rough_sigma']:g} cm: predicted edges hit "
+                      f"per step {g0['rough_hits_per_step']:.4g} -> "
+                      f"{g1['rough_hits_per_step']:.4g} (predicted survival over "
+                      f"{g0['rough_steps']} steps {g0['rough_predicted_survival']:.3g} -> "
+                      f"{g1['rough_predicted_survival']:.3g}; measure it with ultmodel "
+                      f"uneven --rough)")
         if "check" in out:
             c = out["check"]
             print(f"{c['n_steps']}-step simulation from the apex lowered by "
@@ -1056,8 +1079,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tune from at most this many screened cycles, best first, "
                          "until one converges and survives the check (default 5)")
     tp.add_argument("--objective", default="stability,speed=10,margin=0.1",
-                    help="weighted terms stability, speed, robustness, margin, fold, e.g. "
-                         "'stability,speed=10' (default stability,speed=10,margin=0.1)")
+                    help="weighted terms stability, speed, robustness, margin, fold, "
+                         "posture, step_down, rough, e.g. 'stability,speed=10' (default "
+                         "stability,speed=10,margin=0.1)")
+    tp.add_argument("--keep-certified", action="store_true",
+                    help="reject every step whose cycle leaves max|lambda| <= "
+                         "--target-radius, the speed within 2 %% (and the posture band "
+                         "when given); the start (--screen 0) must meet them")
+    tp.add_argument("--step-height", type=float, default=0.10,
+                    help="the step_down term's step (m, default 0.10)")
+    tp.add_argument("--rough-sigma", type=float, default=0.02,
+                    help="the rough term's roughness (m, default 0.02)")
+    tp.add_argument("--rough-length", type=float, default=0.3,
+                    help="the rough term's piece length (m, default 0.3)")
+    tp.add_argument("--rough-target", type=float, default=0.9,
+                    help="with the rough term, tuning stops once the predicted survival "
+                         "over 100 steps reaches this (default 0.9)")
     tp.add_argument("--posture", default=None, metavar="MIN:MAX",
                     help="keep the cycle's time-weighted mean trunk inclination in "
                          "[MIN, MAX] rad (positive: forward lean); turns the posture "

@@ -107,7 +107,8 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
 # derivative of diffrax's event root finder holds two Python callbacks, and no cache
 # stores a program with callbacks (docs/developer.md).
 #: how often each program was traced
-TRACES = {"newton": 0, "multi_newton": 0, "posture": 0, "effort": 0, "speed": 0}
+TRACES = {"newton": 0, "multi_newton": 0, "posture": 0, "effort": 0, "speed": 0,
+          "rough_hits": 0}
 _JITTED = {}  # (name, static configuration) -> jitted function
 _LOCK = threading.Lock()
 

@@ -23,6 +23,7 @@ from .solver import SolverOptions
 
 #: index of `y_c` in the apex section's coordinates (`return_maps.SECTIONS`)
 APEX_Y_C = SECTIONS["apex"].index("y_c")
+APEX_Y_F = SECTIONS["apex"].index("y_f")
 
 #: the paper's perturbation: the apex height lowered by 7.5 %
 FRACTION = 0.075
@@ -31,6 +32,12 @@ FRACTION = 0.075
 def perturb_apex(z, fraction):
     """The apex point with the trunk height `y_c` lowered by `fraction`."""
     return z.at[APEX_Y_C].multiply(1.0 - fraction)
+
+
+def raise_apex(z, height):
+    """The apex point `height` m higher above the ground (trunk and foot): what a step
+    down of `height` met before touchdown does (docs/uneven.md)."""
+    return z.at[APEX_Y_C].add(height).at[APEX_Y_F].add(height)
 
 
 def perturbed_start(z_apex, fraction: float = FRACTION):
@@ -147,4 +154,5 @@ def basin_fraction(z_apex, params: Params, setpoints: Setpoints,
 
 __all__ = ["BASIN_BOX", "BASIN_POINTS", "FRACTION", "basin_fraction", "basin_fractions",
            "basin_offsets", "basin_starts",
-           "perturb_apex", "perturbed_start", "perturbed_survival", "survival_check"]
+           "perturb_apex", "perturbed_start", "perturbed_survival", "raise_apex",
+           "survival_check"]

@@ -39,7 +39,8 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
               screen_candidates: int = 5, check_steps: int = 100,
               perturbation: float = 0.075, iterations=None, max_iterations: int = 300,
               learning_rate: float | None = None, target_radius: float | None = None,
-              progress=None, screen_progress: bool = False, log=None) -> GaitTuning:
+              progress=None, screen_progress: bool = False, log=None,
+              keep_certified: bool = False) -> GaitTuning:
     """Tune `gains` to a stable cycle at `setpoints` (the `ultmodel tune` job).
 
     The start is the cycle near `z0`, or the least unstable cycle a multi-start Newton
@@ -49,7 +50,8 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
     the cycle's apex lowered by `perturbation`, before and after (apex section).
     `progress(step)` is called after every optimiser step; `screen_progress` shows
     the screen's progress bar; `log(message)` gets a line per screened candidate
-    tried. Raises `ValueError` on bad input, `NoCycleError` when there is no cycle to
+    tried. `keep_certified` (`tune_gains`; no screen): every step stays a certified
+    gait. Raises `ValueError` on bad input, `NoCycleError` when there is no cycle to
     start from."""
     from .cycles import find_cycles, find_limit_cycle
     from .perturbation import survival_check
@@ -62,6 +64,9 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
     if screen and section != "apex":
         raise ValueError("the screen runs on the apex section; use section 'apex' or no "
                          "screen")
+    if keep_certified and screen:
+        raise ValueError("keep_certified tunes from a certified cycle: give its gains and "
+                         "run no screen (screen=0)")
     if screen_candidates < 1:
         raise ValueError(f"screen_candidates must be >= 1, got {screen_candidates}")
     gains = check_gain_names(gains)  # before the screen runs, not after it
@@ -105,7 +110,8 @@ def tune_gait(params: Params, setpoints: Setpoints, thresholds: Thresholds | Non
                                f"from ({why}); try a larger screen or another seed")
     else:
         res = tune_gains(params, setpoints, thresholds, z0=z0, gains=gains,
-                         objective=objective, section=section, progress=progress, **kw)
+                         objective=objective, section=section, progress=progress,
+                         keep_certified=keep_certified, **kw)
     check = None
     if check_steps > 0 and section == "apex":
         check = {

@@ -56,6 +56,22 @@ Objective terms (weights in `Objective`; a weight of 0 drops the term):
   the smooth extremes over the cycle in `[theta_min, theta_max]`) in units of
   `POSTURE_SCALE` (0.05 rad, about 3 deg): 0 inside the band, `(v / 0.05)^2` for a
   violation of `v` rad (`posture.map_posture`: exact quadrature along the cycle).
+- `step_down` (apex section): the robustness term's contraction for a step down of
+  `step_height` m (default 0.10) instead of the lowered apex. On flat ground beyond
+  the step, a step down met anywhere in the flight before touchdown is the same as an
+  apex `step_height` higher (the flight's forces are internal and the ground matters
+  only at touchdown), so the start is the cycle's apex with `y_c` and `y_f` raised by
+  `step_height`; infinite when it falls within the hops (a step is then rejected, so
+  the tuned cycle survives the raised apex for `robustness_hops` hops at least). Over
+  a few hops the distance may grow before it shrinks (at the upright preset of
+  docs/tuning.md, +0.20 for 10 cm although 38 cm is survived for 100 steps), so the
+  term only pushes; the survived step itself is measured on the terrain by
+  `uneven.max_step`.
+- `rough`: the expected number of edges the swinging foot hits over `rough_steps`
+  steps (default 100) on rough ground of roughness `rough_sigma` (m, default 0.02) and
+  piece length `rough_length` (m, default 0.3): `rough_steps * N`, with `N` the
+  per-step prediction of `uneven.map_rough_hits`, so that `exp(-term)` is the predicted
+  survival; the measured survival is `uneven.rough_survival`'s.
 """
 
 from __future__ import annotations
@@ -91,12 +107,19 @@ from .params import (
     validate,
     with_values,
 )
-from .perturbation import perturb_apex, perturbed_start, perturbed_survival, survival_check
+from .perturbation import (
+    perturb_apex,
+    perturbed_start,
+    perturbed_survival,
+    raise_apex,
+    survival_check,
+)
 from .posture import POSTURE_SCALE, Posture, PostureBand, map_posture
 from .posture import violation as band_violation
 from .results import Result
 from .return_maps import SECTIONS, from_section, return_map
 from .solver import SolverOptions
+from .uneven import map_rough_hits
 
 #: the controller gains of the paper (docs/model.md), the VPP offset angle `delta`
 #: (Table I, 0 there) and the optional leg damper
@@ -109,7 +132,8 @@ _LOGISTIC = ("phi0", "delta", "l0_des")
 ZERO_START = {"b_leg": 1.0, "c": 1.0, "b": 1.0, "K": 0.01, "d_vpp": 0.01}
 
 
-WEIGHTS = ("stability", "speed", "robustness", "margin", "fold", "posture")
+WEIGHTS = ("stability", "speed", "robustness", "margin", "fold", "posture", "step_down",
+           "rough")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +146,14 @@ class Objective:
     margin: float = 0.0
     fold: float = 0.0
     posture: float = 0.0
+    step_down: float = 0.0
+    rough: float = 0.0
     perturbation: float = 0.075  # relative lowering of the apex height y_c
+    step_height: float = 0.10  # m, the step_down term's step
+    rough_sigma: float = 0.02  # m, the rough term's roughness
+    rough_length: float = 0.3  # m, the rough term's piece length
+    rough_steps: int = 100  # steps the rough term's expected hits are counted over
+    rough_target: float = 0.9  # the rough term's convergence test: predicted survival
     robustness_hops: int = 3
     gelfand_squarings: int = 5  # k = 2**5 = 32
     posture_band: PostureBand = PostureBand()  # the posture term's bounds (rad)
@@ -141,6 +172,14 @@ class Objective:
         if not (isinstance(self.robustness_hops, int) and self.robustness_hops >= 1):
             raise ValueError(f"robustness_hops must be an int >= 1, got "
                              f"{self.robustness_hops!r}")
+        for name in ("step_height", "rough_sigma", "rough_length"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a number > 0 (m), got {v!r}")
+        if not 0 < self.rough_target < 1:
+            raise ValueError(f"rough_target must be in (0, 1), got {self.rough_target!r}")
+        if not (isinstance(self.rough_steps, int) and self.rough_steps >= 1):
+            raise ValueError(f"rough_steps must be an int >= 1, got {self.rough_steps!r}")
         if not isinstance(self.posture_band, PostureBand):
             raise ValueError(f"posture_band must be a posture.PostureBand, got "
                              f"{self.posture_band!r}")
@@ -269,6 +308,8 @@ class TuneAux(eqx.Module):
     fold: jnp.ndarray  # -log |det(I - DP)|
     posture: Posture  # the cycle's posture (NaN when the posture term is off)
     posture_violation: jnp.ndarray  # the posture term before weighting (NaN: off)
+    step_contraction: jnp.ndarray  # step_down term before weighting (NaN: off)
+    rough_hits: jnp.ndarray  # rough term's expected edges hit per step (NaN: off)
 
 
 class _Problem(eqx.Module):
@@ -284,6 +325,7 @@ class _Problem(eqx.Module):
     thresholds: Thresholds
     weights: jnp.ndarray  # the objective's weights in WEIGHTS order (no recompile)
     band: jnp.ndarray  # the posture band (mean_min, mean_max, theta_min, theta_max)
+    ground: jnp.ndarray  # (step_height, rough_sigma, rough_length, rough_steps)
 
     def models(self, u):
         return _apply(_values(u, self.names, self.ref, self.params), self.params,
@@ -342,20 +384,23 @@ class _Problem(eqx.Module):
             lift = foot_lift_acceleration(r.x_liftoff, p, s, r.phi_d_liftoff)
             total = total + w["margin"] * jnp.where(
                 lift > 0, -jnp.log(lift / (lift + p.g)), jnp.inf)
+        step = hits = jnp.nan
+        starts = []  # perturbed starts of the contraction terms
         if ob.robustness > 0:
-            zp = perturb_apex(z, ob.perturbation)
-            d0 = jnp.linalg.norm(zp - z)
-
-            def hop(carry, _):  # a scan: one copy of the map in the program
-                zk, ok = carry
-                rk = self.map(zk, u)
-                return (rk.z, ok & (rk.result == Result.COMPLETED)), None
-
-            (zk, ok), _ = jax.lax.scan(hop, (zp, jnp.asarray(True)), None,
-                                       length=ob.robustness_hops)
-            contraction = jnp.where(
-                ok, jnp.log(jnp.linalg.norm(zk - z) / d0) / ob.robustness_hops, jnp.inf)
-            total = total + w["robustness"] * contraction
+            starts.append(perturb_apex(z, ob.perturbation))
+        if ob.step_down > 0:  # the apex raised above the ground by the step's height
+            starts.append(raise_apex(z, self.ground[0]))
+        if starts:
+            c = self._contractions(jnp.stack(starts), z, u)
+            if ob.robustness > 0:
+                contraction = c[0]
+                total = total + w["robustness"] * contraction
+            if ob.step_down > 0:
+                step = c[-1]
+                total = total + w["step_down"] * step
+        if ob.rough > 0:
+            hits = map_rough_hits(r, p, s, self.opts, self.ground[1], self.ground[2])
+            total = total + w["rough"] * self.ground[3] * hits
         nan = jnp.asarray(jnp.nan, jnp.float64)
         posture = Posture(nan, nan, nan, nan, nan, nan)
         violation = nan
@@ -369,8 +414,36 @@ class _Problem(eqx.Module):
                       speed_error=speed_err, gelfand=rho_s,
                       contraction=jnp.asarray(contraction, jnp.float64),
                       liftoff_acceleration=jnp.asarray(lift, jnp.float64), fold=fold,
-                      posture=posture, posture_violation=violation)
+                      posture=posture, posture_violation=violation,
+                      step_contraction=jnp.asarray(step, jnp.float64),
+                      rough_hits=jnp.asarray(hits, jnp.float64))
         return (total, z), jax.tree_util.tree_map(jax.lax.stop_gradient, aux)
+
+    def _contractions(self, starts, z, u):
+        """`(1/m) log(|P^m(z_p) - z| / |z_p - z|)` for each row `z_p` of `starts`
+        (m = `robustness_hops`; infinite where a hop falls): one scan over the hops,
+        the map batched over the starts (one copy of the map in the program)."""
+        m = self.objective.robustness_hops
+        d0 = jnp.linalg.norm(starts - z, axis=1)
+
+        def one(zk):
+            rk = self.map(zk, u)
+            return rk.z, rk.result == Result.COMPLETED
+
+        step = one if starts.shape[0] == 1 else jax.vmap(one)
+
+        def hop(carry, _):
+            zk, ok = carry
+            if starts.shape[0] == 1:
+                zn, fine = step(zk[0])
+                zn, fine = zn[None], fine[None]
+            else:
+                zn, fine = step(zk)
+            return (zn, ok & fine), None
+
+        (zk, ok), _ = jax.lax.scan(hop, (starts, jnp.ones(starts.shape[0], bool)), None,
+                                   length=m)
+        return jnp.where(ok, jnp.log(jnp.linalg.norm(zk - z, axis=1) / d0) / m, jnp.inf)
 
     def value_and_grad(self, u, z0):
         """`(aux, d objective/du, dz*/du)`."""
@@ -407,6 +480,24 @@ class TuneStep:
     # the trial cycle's exact posture (rad: mean_theta, min_theta, max_theta) when the
     # posture term is on, else None
     posture: dict | None = None
+    # the uneven-ground terms (`ground_terms`) when one of them is on, else None
+    ground: dict | None = None
+
+
+def ground_terms(aux: TuneAux, objective: Objective) -> dict | None:
+    """The step_down and rough terms' values at one evaluation (None when both are
+    off): `step_contraction` (the raised apex's mean log-contraction per hop),
+    `rough_hits_per_step` and `rough_predicted_survival` over `rough_steps` steps."""
+    out = {}
+    if objective.step_down > 0:
+        out["step_height"] = objective.step_height
+        out["step_contraction"] = float(aux.step_contraction)
+    if objective.rough > 0:
+        n = float(aux.rough_hits)
+        out.update(rough_sigma=objective.rough_sigma, rough_length=objective.rough_length,
+                   rough_hits_per_step=n, rough_steps=objective.rough_steps,
+                   rough_predicted_survival=math.exp(-objective.rough_steps * n))
+    return out or None
 
 
 @dataclasses.dataclass
@@ -429,6 +520,8 @@ class TuneResult:
     seconds: float
 
     objective_before: float = math.nan
+    ground_before: dict | None = None  # `ground_terms` at the start cycle
+    ground_after: dict | None = None  # and at the tuned one
 
     @property
     def posture_before(self) -> Posture | None:
@@ -474,6 +567,8 @@ class TuneResult:
                                else self.posture_before.as_json()),
             "posture_after": (None if self.posture_after is None
                               else self.posture_after.as_json()),
+            "ground_before": self.ground_before,
+            "ground_after": self.ground_after,
             # every parameter and set-point after tuning (to rebuild the model)
             "values_after": {n: float(np.asarray(getattr(o, n)))
                              for o, names in ((self.params, PARAM_NAMES),
@@ -515,7 +610,8 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
                max_iterations: int = 300, learning_rate: float = 0.05,
                target_radius: float = 0.9, speed_tol: float = 0.02,
                max_jump: float = 0.1, tol: float = 1e-11, max_newton: int = 30,
-               opts: SolverOptions | None = None, progress=None) -> TuneResult:
+               keep_certified: bool = False, opts: SolverOptions | None = None,
+               progress=None) -> TuneResult:
     """Tune `gains` (names of `GAIN_NAMES` or set-points) from the cycle near `z0`.
 
     Optimiser: `optax.adam(learning_rate)` on the reparametrised variables (module
@@ -525,12 +621,19 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
 
     Each trial step starts Newton at the IFT prediction `z* + (dz*/du) du`.
 
+    `keep_certified`: the start cycle must meet the convergence test's gait
+    conditions (converged, `max |lambda| <= target_radius`, `|speed error| <=
+    speed_tol`, and the posture inside the band when that term is on), and every step
+    whose cycle leaves them is rejected like a lost cycle: the run improves the other
+    terms (e.g. `rough`) of a certified gait without leaving the certified set.
+
     Stops after `iterations` steps if given; otherwise at its own convergence test —
     the cycle converged with `max |lambda| <= target_radius` and, when the speed term is
     on, `|speed error| <= speed_tol`, and when the posture term is on, the cycle's
-    exact posture inside the band (`PostureBand.contains`) — or when `max_iterations`
-    is reached, or the step size collapses. `progress(step: TuneStep)` is called after
-    every attempt."""
+    exact posture inside the band (`PostureBand.contains`), when the rough term is
+    on, the predicted survival `exp(-rough_steps N) >= rough_target` — or when
+    `max_iterations` is reached, or the step size collapses. `progress(step:
+    TuneStep)` is called after every attempt."""
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
@@ -546,9 +649,14 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
         v = float(getattr(params if n in PARAM_NAMES else setpoints, n))
         if n in names and not lo < v < hi:
             raise ValueError(f"tuning {n} needs a start value in {what}, got {v!r}")
-    if objective.robustness > 0 and section != "apex":
-        raise ValueError("the robustness term perturbs the apex height; use "
-                         "section='apex' with it")
+    for term in ("robustness", "step_down"):
+        if getattr(objective, term) > 0 and section != "apex":
+            raise ValueError(f"the {term} term perturbs the apex height; use "
+                             f"section='apex' with it")
+    if not thresholds.terrain.is_flat:
+        raise ValueError("tune_gains: thresholds.terrain must be flat (the cycle is a "
+                         "flat-ground cycle; the step_down and rough terms model the "
+                         "uneven ground)")
     if iterations is not None and not (isinstance(iterations, int) and iterations >= 1):
         raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
     if not (learning_rate > 0 and math.isfinite(learning_rate)):
@@ -590,14 +698,29 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     limit = iterations if iterations is not None else max_iterations
     converged, reason = False, "max_iterations"
 
+    def certified(a, c):
+        """Why the cycle fails the convergence test's gait conditions, or ''."""
+        if c.result != CycleResult.CONVERGED:
+            return f"Newton {c.result.label}"
+        if c.spectral_radius > target_radius:
+            return f"max|lambda| {c.spectral_radius:.4f} > {target_radius}"
+        track = objective.speed > 0 or keep_certified
+        if track and abs(float(a.speed_error)) > speed_tol:
+            return f"speed error {float(a.speed_error):+.4f}"
+        if objective.posture > 0 and not objective.posture_band.contains(a.posture):
+            return "posture outside the band"
+        return ""
+
     def done(a, c):
-        ok = c.result == CycleResult.CONVERGED and c.spectral_radius <= target_radius
-        if objective.speed > 0:
-            ok = ok and abs(float(a.speed_error)) <= speed_tol
-        if objective.posture > 0:  # the exact measures inside the band
-            ok = ok and objective.posture_band.contains(a.posture)
+        ok = not certified(a, c)
+        if objective.rough > 0:  # the predicted survival reaches the target
+            ok = ok and (math.exp(-objective.rough_steps * float(a.rough_hits))
+                         >= objective.rough_target)
         return ok
 
+    if keep_certified and certified(aux, cycle0):
+        raise ValueError(f"keep_certified needs a start cycle that meets the convergence "
+                         f"test's gait conditions; it does not: {certified(aux, cycle0)}")
     if iterations is None and done(aux, cycle0):
         converged, reason = True, "converged"
         limit = 0
@@ -617,6 +740,8 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
             why = "rejected: objective not finite (a fall in the robustness hops?)"
         elif jump > max_jump:
             why = f"rejected: cycle {jump:.3g} away from the prediction"
+        elif keep_certified and certified(a_new, c_new):
+            why = f"rejected: {certified(a_new, c_new)}"
         else:
             why = "accepted"
         accepted = why == "accepted"
@@ -629,7 +754,8 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
                         values=_float_values(names, ref, params, u_new),
                         learning_rate=lr,
                         posture=(a_new.posture.as_json() if objective.posture > 0
-                                 else None))
+                                 else None),
+                        ground=ground_terms(a_new, objective))
         history.append(step)
         if progress is not None:
             progress(step)
@@ -659,7 +785,9 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
                       speed_before=speed0, speed_after=float(best["aux"].speed),
                       params=p1, setpoints=s1, history=history, converged=converged,
                       reason=reason, seconds=time.perf_counter() - t_start,
-                      objective_before=float(aux.total))
+                      objective_before=float(aux.total),
+                      ground_before=ground_terms(aux, objective),
+                      ground_after=ground_terms(best["aux"], objective))
 
 
 def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objective=None,
@@ -675,7 +803,10 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
                                     robustness=float(objective.robustness > 0),
                                     margin=float(objective.margin > 0),
                                     posture=float(objective.posture > 0),
-                                    posture_band=PostureBand())
+                                    step_down=float(objective.step_down > 0),
+                                    rough=float(objective.rough > 0),
+                                    step_height=0.1, rough_sigma=0.02, rough_length=0.3,
+                                    rough_steps=100, posture_band=PostureBand())
     names = tuple(gains)
     return _Problem(names=names,
                     ref=jnp.asarray(_ref_values(names, params, setpoints), jnp.float64),
@@ -685,10 +816,13 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
                     thresholds=Thresholds() if thresholds is None else thresholds,
                     weights=jnp.asarray([getattr(objective, n) for n in WEIGHTS],
                                         jnp.float64),
-                    band=objective.posture_band.as_array())
+                    band=objective.posture_band.as_array(),
+                    ground=jnp.asarray([objective.step_height, objective.rough_sigma,
+                                        objective.rough_length, objective.rough_steps],
+                                       jnp.float64))
 
 
 __all__ = ["GAIN_NAMES", "STRUCTURAL_ZEROS", "WEIGHTS", "Objective", "TuneAux",
            "TuneResult", "TuneStep", "check_gain_names", "cycle_speed", "evaluate",
-           "gelfand_radius", "make_problem", "mean_speed", "perturb_apex",
+           "gelfand_radius", "ground_terms", "make_problem", "mean_speed", "perturb_apex",
            "perturbed_start", "perturbed_survival", "survival_check", "tune_gains"]

@@ -14,6 +14,25 @@ flat ground at 0 and meets the terrain ahead:
 - `rough_survival`: the fraction of `seeds` rough grounds (`Terrain.rough`, pieces of
   `length` m at N(0, sigma^2) heights, from the same edge position on) on which the
   gait survives `n_steps` steps, with a Wilson score interval.
+- `rough_hits` / `map_rough_hits`: a smooth prediction of that survival from the
+  cycle alone (the tuning objective's `rough` term). On rough ground the gaits fall
+  where the swinging foot, low above the ground just after lift-off or just before
+  touchdown, passes an edge to a higher piece (`foot_hit_step`). With edges a
+  distance `length` apart at a uniformly random offset, and the next piece higher than
+  the current one by `dh ~ N(0, 2 sigma^2)`, the expected number of such edges per
+  step is
+
+      N = (1 / length) * integral over the flight of Q(y_f / (sqrt(2) sigma)) |xd_f| dt
+
+  (`Q` the standard normal tail, `y_f` the foot's height above the flat cycle's
+  ground): each stretch `|xd_f| dt` of the foot's travel holds an edge with
+  probability `|xd_f| dt / length`, and that edge is hit when the height step exceeds
+  the foot's height. The prediction `exp(-n_steps N)` for surviving `n_steps` steps
+  ignores what a survived piece does to the next steps (the cycle perturbed by the
+  changed ground, the piece heights the foot passes after the first edge), so it is
+  a surrogate, compared with `rough_survival` in docs/uneven.md. The integral runs
+  along the logged segments of one return of the map (`return_maps.resolve_segment`:
+  no event is located again), so it is smooth in the cycle and the gains.
 """
 
 from __future__ import annotations
@@ -189,5 +208,67 @@ def rough_survival(z, params: Params, setpoints: Setpoints, sigma: float, *,
             "median_steps": float(np.median(steps))}
 
 
-__all__ = ["STEP_MAX", "edge_position", "max_step", "pad", "rough_survival",
-           "wilson_interval"]
+def map_rough_hits(r, params: Params, setpoints: Setpoints, opts, sigma, length):
+    """`N`, the expected number of edges the foot hits per step on rough ground of
+    roughness `sigma` and piece length `length` (module docstring), along the return
+    `r` of a map (`return_maps.MapResult`); pure JAX, NaN where the map did not
+    complete. `sigma`, `length` may be traced values."""
+    import jax
+    import jax.numpy as jnp
+
+    from .dynamics import IX
+    from .return_maps import resolve_segment
+
+    yf, xdf = IX["y_f"], IX["xd_f"]
+    log = r.segments
+    scale = jnp.sqrt(2.0) * sigma
+
+    def rates(x):  # Q(y / scale) |xd_f| / length (0 in stance: the foot is still)
+        return (0.5 * jax.scipy.special.erfc(x[yf] / (scale * jnp.sqrt(2.0)))
+                * jnp.abs(x[xdf]) / length)[None]
+
+    def body(_, seg):
+        x0, ta, ph, st = seg
+        _, q = resolve_segment(x0, ta, ph, st, params, setpoints, opts, 2, rates)
+        # a segment that did not run (t1 == t0) or a stance adds nothing
+        return None, jnp.where((ta > 0) & ~st, q[0], 0.0)
+
+    tau = log.t1 - log.t0
+    _, q = jax.lax.scan(body, None, (log.x0, tau, log.phi_d, log.stance))
+    return jnp.where(r.result == Result.COMPLETED, jnp.sum(q), jnp.nan)
+
+
+def rough_hits(z, params: Params, setpoints: Setpoints, sigma: float, *,
+               length: float = 0.3, n_steps: int = 100,
+               thresholds: Thresholds | None = None, opts=None) -> dict:
+    """The smooth prediction for the cycle at apex `z` (module docstring): the
+    expected edges hit per step `hits_per_step` and `predicted_survival =
+    exp(-n_steps * hits_per_step)`. One compiled program (`cycles._program`, new values
+    do not recompile)."""
+    import jax.numpy as jnp
+
+    from .cycles import _program
+    from .return_maps import return_map
+    from .solver import with_defaults
+
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"rough_hits: sigma must be > 0 m, got {sigma!r}")
+    if not (math.isfinite(length) and length > 0):
+        raise ValueError(f"rough_hits: length must be > 0 m, got {length!r}")
+    params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds,
+                                                        opts)
+    flat = dataclasses.replace(thresholds, terrain=Terrain.flat())
+
+    def fn(zz, p, s, t, sg, ln):
+        return map_rough_hits(return_map("apex")(zz, p, s, t, opts), p, s, opts, sg, ln)
+
+    n = float(_program("rough_hits", (opts,), fn,
+                       (jnp.asarray(z, jnp.float64), params, setpoints, flat,
+                        jnp.asarray(sigma, jnp.float64),
+                        jnp.asarray(length, jnp.float64))))
+    return {"sigma": float(sigma), "length": float(length), "hits_per_step": n,
+            "n_steps": int(n_steps), "predicted_survival": math.exp(-n_steps * n)}
+
+
+__all__ = ["STEP_MAX", "edge_position", "map_rough_hits", "max_step", "pad",
+           "rough_hits", "rough_survival", "wilson_interval"]
