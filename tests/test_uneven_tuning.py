@@ -8,7 +8,9 @@
   step's height, by simulating both (`simulate` on the terrain vs on flat ground);
 - the gradient of an objective with both terms against central differences;
 - a tuning run with `keep_certified` accepts only certified gaits and reports both
-  terms before and after; bad settings are clear errors.
+  terms before and after; bad settings are clear errors;
+- the atlas's uneven-ground columns, all cells in one engine run, equal each gait
+  measured alone.
 """
 
 import dataclasses
@@ -138,3 +140,36 @@ def test_tuning_refuses_a_terrain_and_the_step_term_off_the_apex_section():
         tuning.Objective.parse("stability,bumps=1")
     ob = tuning.Objective.parse("stability,rough=2,step_down", rough_sigma=0.01)
     assert ob.rough == 2.0 and ob.step_down == 1.0 and ob.rough_sigma == 0.01
+
+
+def test_atlas_uneven_columns_equal_each_gait_alone():
+    """`atlas.fill_uneven` measures all certified cells in the same engine runs
+    (`uneven.max_steps`, `uneven.rough_survivals`); each cell equals its gait
+    measured alone (`max_step`, `rough_survival`), and the atlas file carries them."""
+    from ultmodel_jax import atlas as A
+
+    names = ("upright_4.6_0.091", "upright_5.0_0.087")
+    spec = A.AtlasSpec(xd_c_des=(4.6, 5.0), l0_des=(0.087, 0.091), uneven=True,
+                       rough_sigma=0.01, rough_seeds=3)
+    cells = {(0, 1): presets.get(names[0]), (1, 0): presets.get(names[1])}
+    records = {k: {"status": "certified", "z": list(pr.z), "gains": dict(pr.gains)}
+               for k, pr in cells.items()}
+    records[(0, 0)] = {"status": "unstable"}
+    kw = dict(n_steps=N, points=3, rounds=2, lanes=4)
+    out = A.fill_uneven(spec, records, **kw)
+    assert "rough_survival" not in out[(0, 0)]
+    for k, pr in cells.items():
+        p, s = pr.params(u.Params()), u.Setpoints(*pr.setpoint)
+        # (the step down runs the same code with the other sign)
+        alone = uneven.max_step(pr.z, p, s, up=True, max_height=uneven.STEP_MAX, **kw)
+        assert out[k]["max_step_up"] == alone["height"], k
+        assert 0 < out[k]["max_step_down"] <= uneven.STEP_MAX
+        alone = uneven.rough_survival(pr.z, p, s, 0.01, seeds=3, n_steps=N, lanes=4)
+        assert out[k]["rough_survival"] == alone["probability"], k
+    ds = A.to_dataset(spec, out)
+    assert float(ds["max_step_up"].sel(xd_c_des=5.0, l0_des=0.087)) == out[(1, 0)][
+        "max_step_up"]
+    assert np.isnan(float(ds["rough_survival"].sel(xd_c_des=4.6, l0_des=0.087)))
+    assert "0.01" in ds.attrs["rough_ground"]
+    assert spec.config()["uneven"] == {"rough_sigma": 0.01, "rough_seeds": 3}
+    assert "uneven" not in A.AtlasSpec(xd_c_des=(5.0,), l0_des=(0.087,)).config()

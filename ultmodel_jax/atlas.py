@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import sys
@@ -92,6 +93,11 @@ class AtlasSpec:
     basin_lanes: int = 512  # sweep-engine lanes per device for the basin (the sweeps'
     # default: their programs; the results do not depend on it)
     opts: SolverOptions = dataclasses.field(default_factory=SolverOptions)
+    # uneven ground (docs/uneven.md) for the certified cells: max_step_down/up and
+    # rough_survival at `rough_sigma` m over `rough_seeds` grounds (off by default)
+    uneven: bool = False
+    rough_sigma: float = 0.001
+    rough_seeds: int = 50
 
     def __post_init__(self):
         from .tuning import check_gain_names
@@ -127,6 +133,10 @@ class AtlasSpec:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if not (isinstance(self.rough_seeds, int) and self.rough_seeds >= 1):
+            raise ValueError(f"rough_seeds must be an int >= 1, got {self.rough_seeds!r}")
+        if not (math.isfinite(self.rough_sigma) and self.rough_sigma > 0):
+            raise ValueError(f"rough_sigma must be > 0 m, got {self.rough_sigma!r}")
         if not (isinstance(self.basin_points, int) and self.basin_points >= 2):
             raise ValueError(f"basin_points must be an int >= 2, got {self.basin_points!r}")
         validate(self.params, Setpoints(), self.thresholds)
@@ -145,7 +155,10 @@ class AtlasSpec:
                     self.posture),
                 "max_tune": self.max_tune, "max_starts": self.max_starts,
                 "subdivisions": self.subdivisions, "basin_points": self.basin_points,
-                "opts": self.opts.describe()}
+                "opts": self.opts.describe(),
+                # only when on: files written without it keep their configuration
+                **({"uneven": {"rough_sigma": self.rough_sigma,
+                               "rough_seeds": self.rough_seeds}} if self.uneven else {})}
 
 
 # ---------------------------------------------------------------- one cell
@@ -259,6 +272,36 @@ def fill_basin(spec: AtlasSpec, records: dict, log=None) -> dict:
     out = dict(records)
     for k, f in zip(keys, fr, strict=True):
         out[k] = dict(records[k], basin_fraction=float(f))
+    return out
+
+
+def fill_uneven(spec: AtlasSpec, records: dict, log=None, *, n_steps: int = N_STEPS,
+                points: int = 15, rounds: int = 2, lanes: int = 64) -> dict:
+    """`max_step_down`, `max_step_up` (m, `uneven.max_steps`, up to
+    `uneven.STEP_MAX`) and `rough_survival` (`uneven.rough_survivals` at
+    `spec.rough_sigma` over `spec.rough_seeds` grounds of 0.3 m pieces) for every
+    certified record that lacks them, all cells in the same runs of the sweep engine;
+    returns the records, updated."""
+    from .uneven import max_steps, rough_survivals
+
+    keys = [k for k, r in sorted(records.items())
+            if r["status"] == "certified" and "rough_survival" not in r]
+    if not keys:
+        return records
+    if log is not None:
+        log(f"uneven ground: {len(keys)} certified cells, steps down and up and "
+            f"{spec.rough_seeds} rough grounds of {spec.rough_sigma} m, {n_steps} steps")
+    gaits = [(np.asarray(records[k]["z"], float), _params(spec.params, records[k]["gains"]),
+              Setpoints(spec.xd_c_des[k[0]], spec.l0_des[k[1]])) for k in keys]
+    kw = dict(n_steps=n_steps, points=points, rounds=rounds, lanes=lanes)
+    down = max_steps(gaits, spec.thresholds, up=False, **kw)
+    up = max_steps(gaits, spec.thresholds, up=True, **kw)
+    rough = rough_survivals(gaits, spec.rough_sigma, seeds=spec.rough_seeds,
+                            n_steps=n_steps, thresholds=spec.thresholds, lanes=lanes)
+    out = dict(records)
+    for k, d, u, r in zip(keys, down, up, rough, strict=True):
+        out[k] = dict(records[k], max_step_down=d["height"], max_step_up=u["height"],
+                      rough_survival=r["probability"])
     return out
 
 
@@ -514,6 +557,11 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
             print(f"atlas: basin of the {n_c} certified cells on the sweep engine ...",
                   file=sys.stderr, flush=True)
         records = fill_basin(spec, records, log)
+        if spec.uneven:
+            if progress:
+                print("atlas: uneven ground for the certified cells on the sweep "
+                      "engine ...", file=sys.stderr, flush=True)
+            records = fill_uneven(spec, records, log)
     except KeyboardInterrupt:
         raise AtlasInterrupted(len(saved), n_total, parts) from None
     finally:
@@ -566,6 +614,11 @@ _FLOATS = {
                  f"(bisection, up to {MAX_DROP})", "1"),
     "basin_fraction": ("fraction of the basin box's starts that survive "
                        f"{N_STEPS} steps (attribute basin_box)", "1"),
+    "max_step_down": (f"largest step down survived for {N_STEPS} steps (uneven; NaN: "
+                      "not computed)", "m"),
+    "max_step_up": (f"largest step up survived for {N_STEPS} steps (uneven)", "m"),
+    "rough_survival": (f"fraction of rough grounds survived for {N_STEPS} steps "
+                       "(attribute rough_ground)", "1"),
     "peak_leg_force": ("largest leg spring force in stance", "N"),
     "peak_hip_torque": ("largest |hip torque| over the period", "N m"),
     "impact_loss": ("foot kinetic energy lost at touchdown, per step", "J"),
@@ -654,7 +707,11 @@ def to_dataset(spec: AtlasSpec, records: dict):
                            f"lowered by {FRACTION}"
                            + ("" if spec.posture is None else ", posture in band")),
         "status_codes": json.dumps({STATUS[c]: c for c in codes}),
-        "basin_box": basin_box_text(spec.basin_points)}
+        "basin_box": basin_box_text(spec.basin_points),
+        "rough_ground": (f"{spec.rough_seeds} grounds of 0.3 m pieces at N(0, "
+                         f"{spec.rough_sigma:g}^2 m^2) heights from the cycle's edge "
+                         f"position (uneven.rough_survivals)" if spec.uneven
+                         else "not computed")}
     pd = as_dict(spec.params, Setpoints(), spec.thresholds)
     for k, v in pd.items():
         if k not in ("xd_c_des", "l0_des") and k not in GAINS:
@@ -697,5 +754,6 @@ def open_atlas(path: str):
 
 
 __all__ = ["CODE", "STATUS", "AtlasInterrupted", "AtlasSpec", "atlas", "certify",
-           "fill_basin", "max_drop", "open_atlas", "seed_cells", "to_dataset", "waves"]
+           "fill_basin", "fill_uneven", "max_drop", "open_atlas", "seed_cells",
+           "to_dataset", "waves"]
 

@@ -337,7 +337,7 @@ def cmd_gait(args):
     r = _run(args)
     p, s, sim = r.params, r.setpoints, r.sim
     tr = dense_trajectory(sim, p, s, dt=args.dt)
-    fig = gait_figure(sim, tr, p, s, step=args.cycle)
+    fig = gait_figure(sim, tr, p, s, step=args.cycle, terrain=r.thresholds.terrain)
     fig.savefig(args.out, dpi=args.dpi, bbox_inches="tight")
     from .plotting import run_summary
 
@@ -710,7 +710,8 @@ def cmd_atlas(args):
                                      if g.strip()),
                          seeds=tuple(args.seed), posture=band, max_tune=args.max_tune,
                          max_starts=args.max_starts, basin_points=args.basin_points,
-                         basin_lanes=args.basin_lanes)
+                         basin_lanes=args.basin_lanes, uneven=args.uneven,
+                         rough_sigma=args.rough_sigma, rough_seeds=args.rough_seeds)
         t0 = time.perf_counter()
         log = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
         ds = atlas(spec, args.out, progress=not (args.no_progress or args.json), log=log,
@@ -1005,6 +1006,15 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--basin-points", type=int, default=5,
                     help="values per axis of the basin box (default 5: 125 starts per "
                          "certified cell; docs/atlas.md)")
+    at.add_argument("--uneven", action="store_true",
+                    help="also measure, for every certified cell, the largest step down "
+                         "and up survived and the survival on rough ground "
+                         "(docs/uneven.md; off by default)")
+    at.add_argument("--rough-sigma", type=float, default=0.001,
+                    help="with --uneven: the rough ground's roughness (m, default "
+                         "0.001; at 0.02 every gait measured so far falls)")
+    at.add_argument("--rough-seeds", type=int, default=50,
+                    help="with --uneven: rough grounds per cell (default 50)")
     at.add_argument("--basin-lanes", type=int, default=512,
                     help="sweep-engine lanes per device for the basin run (default 512, "
                          "the sweep's; results do not depend on it)")

@@ -107,6 +107,15 @@ THRESHOLD_NAMES = tuple(f.name for f in dataclasses.fields(Thresholds)
 ALL_NAMES = PARAM_NAMES + SETPOINT_NAMES + THRESHOLD_NAMES
 
 
+def stack_rows(objs):
+    """One `Params` (or `Setpoints`) whose fields hold the values of `objs`, one row
+    each (numpy arrays; the sweep engine's per-row parameters)."""
+    objs = list(objs)
+    names = tuple(f.name for f in dataclasses.fields(objs[0]))
+    return type(objs[0])(**{f: np.asarray([float(getattr(o, f)) for o in objs])
+                            for f in names})
+
+
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 

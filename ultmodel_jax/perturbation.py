@@ -115,7 +115,7 @@ def basin_fractions(cycles, thresholds: Thresholds | None = None, *,
     the other. Returns a numpy array, one fraction per cycle."""
     import numpy as np
 
-    from .params import PARAM_NAMES, SETPOINT_NAMES
+    from .params import stack_rows
     from .sweep import run_starts
 
     cycles = list(cycles)
@@ -128,13 +128,8 @@ def basin_fractions(cycles, thresholds: Thresholds | None = None, *,
         x0s.append(x0)
         phis.append(np.full(len(x0), phi))
     m = len(x0s[0])
-
-    def stack(objs, names):
-        return type(objs[0])(**{f: np.repeat([float(getattr(o, f)) for o in objs], m)
-                                for f in names})
-
-    p = stack([c[1] for c in cycles], PARAM_NAMES)
-    s = stack([c[2] for c in cycles], SETPOINT_NAMES)
+    p = stack_rows(c[1] for c in cycles for _ in range(m))
+    s = stack_rows(c[2] for c in cycles for _ in range(m))
     res, _ = run_starts(p, s, thresholds, np.concatenate(x0s), np.concatenate(phis),
                         n_steps=n_steps, lanes=lanes)
     return (res["steps"].reshape(len(cycles), m) >= n_steps).mean(axis=1)

@@ -75,12 +75,15 @@ def _shade(ax, traj: Trajectory):
 
 
 def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Setpoints,
-                step: int = 0, n_captures: int = 9):
+                step: int = 0, n_captures: int = 9, terrain=None):
     """Stick-figure captures over one cycle (touchdown `step` to touchdown `step + 1`,
     or to where the run ended) above hip torque, trunk height, leg length and trunk
     inclination against time; stance shaded grey. The inclination panel marks the
     upright (0) and the time-weighted mean over the shown cycle (trapezoidal rule on
-    the plotted samples), with its range in the panel's label."""
+    the plotted samples), with its range in the panel's label. On `terrain` (a
+    `terrain.Terrain`; default flat) each capture stands on the ground around its own
+    foot, +-0.35 m of it drawn (the captures are spread apart, so there is no single
+    ground line)."""
     td_t = np.asarray(sim.touchdown.t)
     td_v = np.asarray(sim.touchdown.valid)
     if step >= len(td_v) or not td_v[step]:
@@ -113,7 +116,11 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
               color="k" if tr.stance[i] else "0.35")
         ax.text(x_shift + spread * j, -0.12, f"{tr.t[i] - t0:.3f} s", ha="center",
                 fontsize=8)
-    ax.axhline(0.0, color="0.3", lw=1)
+        if terrain is not None and not terrain.is_flat:  # the ground around this foot
+            xf = float(tr.state[i, 2])
+            _ground(ax, terrain, xf - 0.35, xf + 0.35, shift=off[0])
+    if terrain is None or terrain.is_flat:
+        _ground(ax, terrain, 0.0, 1.0)
     ax.set_aspect("equal")
     ax.set_ylim(-0.2, 1.7)
     ax.set_xlim(x_shift - 0.6, x_shift + spread * (len(idx) - 1) + 0.6)
@@ -156,8 +163,9 @@ def gait_figure(sim: Simulation, traj: Trajectory, params: Params, setpoints: Se
     return fig
 
 
-def _ground(ax, terrain, xmin, xmax):
-    """The ground line: flat at 0, or the terrain's steps between `xmin` and `xmax`."""
+def _ground(ax, terrain, xmin, xmax, shift=0.0):
+    """The ground line: flat at 0, or the terrain's steps between `xmin` and `xmax`,
+    drawn `shift` m to the right."""
     if terrain is None or terrain.is_flat:
         ax.axhline(0.0 if terrain is None else float(np.asarray(terrain.heights)[0]),
                    color="0.3", lw=1)
@@ -167,7 +175,7 @@ def _ground(ax, terrain, xmin, xmax):
     xs = np.concatenate([[xmin], b[inside], [xmax]])
     i0 = int(np.searchsorted(b, xmin, side="right"))
     hs = h[i0:i0 + len(xs) - 1]
-    ax.stairs(hs, xs, color="0.3", lw=1, baseline=None)
+    ax.stairs(hs, xs + shift, color="0.3", lw=1, baseline=None)
 
 
 def animate(traj: Trajectory, params: Params, out: str, fps: int = 30,

@@ -76,19 +76,23 @@ def edge_position(z, params: Params, setpoints: Setpoints,
     return _cycle_geometry(z, params, setpoints, thresholds, opts)[0]
 
 
-def _survive(z, params, setpoints, thresholds, terrains, n_steps, lanes, opts):
-    """Run the apex start on each terrain of `terrains` (same number of breakpoints)
-    on the engine; returns `(steps, result codes)`."""
+def _survive(rows, thresholds, terrains, n_steps, lanes, opts):
+    """Run each row `(z, params, setpoints)` from its apex on its terrain of
+    `terrains` (same number of breakpoints), all rows in one run of the engine (each
+    row its own parameters); returns `(steps, result codes)`."""
     import jax.numpy as jnp
 
+    from .params import stack_rows
     from .return_maps import apex_to_state
     from .sweep import run_starts
 
-    x0, phi = apex_to_state(jnp.asarray(z, jnp.float64))
+    starts = [apex_to_state(jnp.asarray(z, jnp.float64)) for z, _, _ in rows]
+    x0 = np.stack([np.asarray(x) for x, _ in starts])
+    phi = np.asarray([float(ph) for _, ph in starts])
+    p = stack_rows(r[1] for r in rows)
+    s = stack_rows(r[2] for r in rows)
     th = dataclasses.replace(thresholds, terrain=stack(terrains))
-    n = len(terrains)
-    res, _ = run_starts(params, setpoints, th, np.repeat(np.asarray(x0)[None], n, 0),
-                        float(phi), n_steps=n_steps, opts=opts, lanes=lanes)
+    res, _ = run_starts(p, s, th, x0, phi, n_steps=n_steps, opts=opts, lanes=lanes)
     return res["steps"], res["result"]
 
 
@@ -101,7 +105,19 @@ def max_step(z, params: Params, setpoints: Setpoints,
     first fall], "first_fall": code label or None, "edge_x": m, "at_limit": True if
     no height up to `max_height` fell, "tested": {height: steps}}`. The engine's
     solver is `opts` (default `sweep.DEFAULT_OPTS`). The bracket's width is at most
-    `max_height / points / (points + 1)**(rounds - 1)` (1.25 mm by default)."""
+    `max_height / points / (points + 1)**(rounds - 1)` (1.25 mm by default). Many
+    gaits at once: `max_steps`."""
+    return max_steps([(z, params, setpoints)], thresholds, up=up, n_steps=n_steps,
+                     max_height=max_height, points=points, rounds=rounds, lanes=lanes,
+                     opts=opts)[0]
+
+
+def max_steps(gaits, thresholds: Thresholds | None = None, *, up: bool = False,
+              n_steps: int = 100, max_height: float = STEP_MAX, points: int = 15,
+              rounds: int = 2, lanes: int = 64, opts=None) -> list:
+    """`max_step` for each gait `(z, params, setpoints)` of `gaits`, every round of
+    the bisection for all gaits in one run of the engine (the same answers as one
+    gait at a time: the engine's results do not depend on the schedule)."""
     thresholds = Thresholds() if thresholds is None else thresholds
     for name, v, ok in (("points", points, isinstance(points, int) and points >= 1),
                         ("rounds", rounds, isinstance(rounds, int) and rounds >= 1),
@@ -110,38 +126,49 @@ def max_step(z, params: Params, setpoints: Setpoints,
         if not ok:
             want = "> 0" if name == "max_height" else "an int >= 1"
             raise ValueError(f"max_step: {name} must be {want}, got {v!r}")
-    x_e = edge_position(z, params, setpoints, thresholds, opts)
+    gaits = list(gaits)
     sign = 1.0 if up else -1.0
-    lo, hi = 0.0, float(max_height)
-    tested, first = {}, None
-    at_limit = False
+    st = [{"x_e": edge_position(z, p, s, thresholds, opts), "lo": 0.0,
+           "hi": float(max_height), "tested": {}, "first": None, "at_limit": False,
+           "flat_falls": False, "open": True} for z, p, s in gaits]
     for r in range(rounds):
         # round 0: 0 and `points` heights up to `max_height`; then `points` heights
-        # strictly inside the bracket (its upper end is known to fall)
-        hs = (np.linspace(lo, hi, points + 1) if r == 0
-              else np.linspace(lo, hi, points + 2)[1:-1])
-        steps, codes = _survive(z, params, setpoints, thresholds,
-                                [Terrain.step(x_e, sign * h) for h in hs], n_steps,
-                                lanes, opts)
-        tested.update({float(h): int(s) for h, s in zip(hs, steps, strict=True)})
-        ok = steps >= n_steps
-        if r == 0 and not ok[0]:
-            return {"height": 0.0, "bracket": [0.0, 0.0], "edge_x": x_e,
-                    "first_fall": Result(int(codes[0])).label, "at_limit": False,
-                    "tested": tested, "flat_falls": True}
-        fails = np.nonzero(~ok)[0]
-        if len(fails) == 0:
-            if r == 0:
-                lo, at_limit = hi, True
-                break
-            lo = float(hs[-1])
-            continue
-        f = int(fails[0])
-        first = Result(int(codes[f])).label
-        lo, hi = (float(hs[f - 1]) if f > 0 else lo), float(hs[f])
-    return {"height": lo, "bracket": [lo, hi if not at_limit else lo], "edge_x": x_e,
-            "first_fall": None if at_limit else first, "at_limit": at_limit,
-            "tested": tested, "flat_falls": False}
+        # strictly inside each open bracket (its upper end is known to fall)
+        todo = [g for g in range(len(gaits)) if st[g]["open"]]
+        if not todo:
+            break
+        hs = {g: (np.linspace(st[g]["lo"], st[g]["hi"], points + 1) if r == 0
+                  else np.linspace(st[g]["lo"], st[g]["hi"], points + 2)[1:-1])
+              for g in todo}
+        rows = [gaits[g] for g in todo for _ in hs[g]]
+        terrains = [Terrain.step(st[g]["x_e"], sign * h) for g in todo for h in hs[g]]
+        steps, codes = _survive(rows, thresholds, terrains, n_steps, lanes, opts)
+        at = 0
+        for g in todo:
+            h = hs[g]
+            sg, cg = steps[at:at + len(h)], codes[at:at + len(h)]
+            at += len(h)
+            d = st[g]
+            d["tested"].update({float(a): int(b) for a, b in zip(h, sg, strict=True)})
+            ok = sg >= n_steps
+            if r == 0 and not ok[0]:
+                d.update(lo=0.0, hi=0.0, first=Result(int(cg[0])).label,
+                         flat_falls=True, open=False)
+                continue
+            fails = np.nonzero(~ok)[0]
+            if len(fails) == 0:
+                if r == 0:
+                    d.update(lo=d["hi"], at_limit=True, open=False)
+                else:
+                    d["lo"] = float(h[-1])
+                continue
+            f = int(fails[0])
+            d["first"] = Result(int(cg[f])).label
+            d["lo"], d["hi"] = (float(h[f - 1]) if f > 0 else d["lo"]), float(h[f])
+    return [{"height": d["lo"], "bracket": [d["lo"], d["lo"] if d["at_limit"] else d["hi"]],
+             "edge_x": d["x_e"], "first_fall": None if d["at_limit"] else d["first"],
+             "at_limit": d["at_limit"], "tested": d["tested"],
+             "flat_falls": d["flat_falls"]} for d in st]
 
 
 def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -180,32 +207,54 @@ def rough_survival(z, params: Params, setpoints: Setpoints, sigma: float, *,
     `seeds` grounds (seeds `first_seed, first_seed + 1, ...`), with its Wilson
     interval at `confidence`. The rough part starts at `edge_position` and runs for
     `n_steps + 2` step lengths and a quarter more; the terrains are padded to a
-    power-of-two number of breakpoints (shared compiled programs)."""
+    power-of-two number of breakpoints (shared compiled programs). Many gaits at
+    once: `rough_survivals`."""
+    return rough_survivals([(z, params, setpoints)], sigma, length=length, seeds=seeds,
+                           first_seed=first_seed, n_steps=n_steps,
+                           thresholds=thresholds, lanes=lanes, confidence=confidence,
+                           opts=opts)[0]
+
+
+def rough_survivals(gaits, sigma: float, *, length: float = 0.3, seeds: int = 200,
+                    first_seed: int = 0, n_steps: int = 100,
+                    thresholds: Thresholds | None = None, lanes: int = 64,
+                    confidence: float = 0.95, opts=None) -> list:
+    """`rough_survival` for each gait `(z, params, setpoints)` of `gaits` (each on
+    the same seeds, from its own edge position), all runs in one run of the engine."""
     thresholds = Thresholds() if thresholds is None else thresholds
     if not (isinstance(seeds, int) and seeds >= 1):
         raise ValueError(f"rough_survival: seeds must be an int >= 1, got {seeds!r}")
     if not (0.0 < confidence < 1.0):
         raise ValueError(f"rough_survival: confidence must be in (0, 1), got {confidence}")
-    x_e, step_len = _cycle_geometry(z, params, setpoints, thresholds, opts)
-    end = x_e + 1.25 * (n_steps + 2) * max(step_len, 0.1)
-    ts = [Terrain.rough(float(sigma), float(length), first_seed + i, start=x_e, end=end)
-          for i in range(seeds)]
+    gaits = list(gaits)
+    geo, ts = [], []
+    for z, p, s in gaits:
+        x_e, step_len = _cycle_geometry(z, p, s, thresholds, opts)
+        end = x_e + 1.25 * (n_steps + 2) * max(step_len, 0.1)
+        geo.append((x_e, end))
+        ts += [Terrain.rough(float(sigma), float(length), first_seed + i, start=x_e,
+                             end=end) for i in range(seeds)]
     n_b = max(t.n_breaks for t in ts)
     size = 1 << int(math.ceil(math.log2(n_b)))
     ts = [pad(t, size) for t in ts]
-    steps, codes = _survive(z, params, setpoints, thresholds, ts, n_steps, lanes, opts)
-    ok = steps >= n_steps
-    k = int(ok.sum())
-    lo, hi = wilson_interval(k, seeds, confidence)
-    falls = {}
-    for c in codes[~ok]:
-        lab = Result(int(c)).label
-        falls[lab] = falls.get(lab, 0) + 1
-    return {"sigma": float(sigma), "length": float(length), "seeds": seeds,
-            "first_seed": first_seed, "survived": k, "probability": k / seeds,
-            "interval": [lo, hi], "confidence": confidence, "falls": falls,
-            "edge_x": x_e, "end_x": end, "breakpoints": size,
-            "median_steps": float(np.median(steps))}
+    rows = [g for g in gaits for _ in range(seeds)]
+    steps, codes = _survive(rows, thresholds, ts, n_steps, lanes, opts)
+    out = []
+    for g, (x_e, end) in enumerate(geo):
+        sg, cg = steps[g * seeds:(g + 1) * seeds], codes[g * seeds:(g + 1) * seeds]
+        ok = sg >= n_steps
+        k = int(ok.sum())
+        lo, hi = wilson_interval(k, seeds, confidence)
+        falls = {}
+        for c in cg[~ok]:
+            lab = Result(int(c)).label
+            falls[lab] = falls.get(lab, 0) + 1
+        out.append({"sigma": float(sigma), "length": float(length), "seeds": seeds,
+                    "first_seed": first_seed, "survived": k, "probability": k / seeds,
+                    "interval": [lo, hi], "confidence": confidence, "falls": falls,
+                    "edge_x": x_e, "end_x": end, "breakpoints": size,
+                    "median_steps": float(np.median(sg))})
+    return out
 
 
 def map_rough_hits(r, params: Params, setpoints: Setpoints, opts, sigma, length):
@@ -270,5 +319,5 @@ def rough_hits(z, params: Params, setpoints: Setpoints, sigma: float, *,
             "n_steps": int(n_steps), "predicted_survival": math.exp(-n_steps * n)}
 
 
-__all__ = ["STEP_MAX", "edge_position", "map_rough_hits", "max_step", "pad",
-           "rough_hits", "rough_survival", "wilson_interval"]
+__all__ = ["STEP_MAX", "edge_position", "map_rough_hits", "max_step", "max_steps", "pad",
+           "rough_hits", "rough_survival", "rough_survivals", "wilson_interval"]
