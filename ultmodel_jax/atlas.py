@@ -252,21 +252,27 @@ def _objective(band, robustness=False):
     return Objective(stability=1.0, speed=1.0, posture=1.0, posture_band=band, **kw)
 
 
+def _missing(spec: AtlasSpec, records: dict, key: str):
+    """`(keys, gaits)` of the certified records without `key`: their cells and
+    `(z, params, setpoints)` each."""
+    keys = [k for k, r in sorted(records.items())
+            if r["status"] == "certified" and key not in r]
+    gaits = [(np.asarray(records[k]["z"], float), _params(spec.params, records[k]["gains"]),
+              Setpoints(spec.xd_c_des[k[0]], spec.l0_des[k[1]])) for k in keys]
+    return keys, gaits
+
+
 def fill_basin(spec: AtlasSpec, records: dict, log=None) -> dict:
     """`basin_fraction` for every certified record that lacks it, all in one run of
     the sweep engine (`perturbation.basin_fractions`); returns the records, updated."""
     from .perturbation import basin_fractions
 
-    keys = [k for k, r in sorted(records.items())
-            if r["status"] == "certified" and "basin_fraction" not in r]
+    keys, cycles = _missing(spec, records, "basin_fraction")
     if not keys:
         return records
     if log is not None:
         log(f"basin: {len(keys)} certified cells, {spec.basin_points}**3 starts each, "
             f"{N_STEPS} steps, one run of the sweep engine")
-    cycles = [(np.asarray(records[k]["z"], float),
-               _params(spec.params, records[k]["gains"]),
-               Setpoints(spec.xd_c_des[k[0]], spec.l0_des[k[1]])) for k in keys]
     fr = basin_fractions(cycles, spec.thresholds, points=spec.basin_points,
                          n_steps=N_STEPS, lanes=spec.basin_lanes)
     out = dict(records)
@@ -284,15 +290,12 @@ def fill_uneven(spec: AtlasSpec, records: dict, log=None, *, n_steps: int = N_ST
     returns the records, updated."""
     from .uneven import max_steps, rough_survivals
 
-    keys = [k for k, r in sorted(records.items())
-            if r["status"] == "certified" and "rough_survival" not in r]
+    keys, gaits = _missing(spec, records, "rough_survival")
     if not keys:
         return records
     if log is not None:
         log(f"uneven ground: {len(keys)} certified cells, steps down and up and "
             f"{spec.rough_seeds} rough grounds of {spec.rough_sigma} m, {n_steps} steps")
-    gaits = [(np.asarray(records[k]["z"], float), _params(spec.params, records[k]["gains"]),
-              Setpoints(spec.xd_c_des[k[0]], spec.l0_des[k[1]])) for k in keys]
     kw = dict(n_steps=n_steps, points=points, rounds=rounds, lanes=lanes)
     down = max_steps(gaits, spec.thresholds, up=False, **kw)
     up = max_steps(gaits, spec.thresholds, up=True, **kw)
