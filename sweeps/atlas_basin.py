@@ -26,34 +26,29 @@ def main(argv=None):
     ap.add_argument("--lanes", type=int, default=512, help="sweep-engine lanes per device")
     args = ap.parse_args(argv)
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
 
-    from ultmodel_jax.atlas import _FLOATS, GAINS, N_STEPS, basin_box_text, open_atlas
-    from ultmodel_jax.params import (
-        PARAM_NAMES,
-        THRESHOLD_NAMES,
-        Params,
-        Setpoints,
-        Thresholds,
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
+
+    from ultmodel_jax.atlas import (
+        _FLOATS,
+        N_STEPS,
+        basin_box_text,
+        certified_gaits,
+        file_thresholds,
+        open_atlas,
     )
     from ultmodel_jax.perturbation import BASIN_POINTS, basin_fractions
     from ultmodel_jax.sweep_io import write_dataset
 
     ds = open_atlas(args.file)
-    body = {n: float(ds.attrs[f"param_{n}"]) for n in PARAM_NAMES if n not in GAINS}
-    th = Thresholds(**{n: float(ds.attrs[f"param_{n}"]) for n in THRESHOLD_NAMES})
-    cert = ds["certified"].values.astype(bool)
-    keys = list(zip(*np.nonzero(cert), strict=True))
-    cycles = []
-    for i, j in keys:
-        cell = ds.isel(xd_c_des=int(i), l0_des=int(j))
-        gains = {n: float(cell[f"gain_{n}"]) for n in GAINS}
-        cycles.append((cell["z"].values, Params(**body, **gains),
-                       Setpoints(float(cell["xd_c_des"]), float(cell["l0_des"]))))
+    th = file_thresholds(ds)
+    keys, cycles = certified_gaits(ds)
     t = time.perf_counter()
     fr = basin_fractions(cycles, th, points=BASIN_POINTS, n_steps=N_STEPS,
                          lanes=args.lanes)
     wall = time.perf_counter() - t
-    grid = np.full(cert.shape, np.nan)
+    grid = np.full(ds["certified"].shape, np.nan)
     for (i, j), f in zip(keys, fr, strict=True):
         grid[i, j] = f
     long, units = _FLOATS["basin_fraction"]

@@ -103,14 +103,15 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
 
-    from ultmodel_jax.atlas import GAINS, STATUS, open_atlas
-    from ultmodel_jax.params import PARAM_NAMES, THRESHOLD_NAMES, Params, Thresholds
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
+
+    from ultmodel_jax.atlas import STATUS, cell_gait, file_thresholds, open_atlas
     from ultmodel_jax.solver import SolverOptions
 
     ds = open_atlas(args.file)
-    body = {n: float(ds.attrs[f"param_{n}"]) for n in PARAM_NAMES if n not in GAINS}
-    th = Thresholds(**{n: float(ds.attrs[f"param_{n}"]) for n in THRESHOLD_NAMES})
+    th = file_thresholds(ds)
     opts = SolverOptions()
     cert = ds["certified"].values.astype(bool)
     status = ds["status"].values
@@ -127,10 +128,8 @@ def main(argv=None):
             if not nb:
                 continue
             a, b = min(nb, key=lambda c: rho[c])
-            cell = ds.isel(xd_c_des=a, l0_des=b)
-            gains = {n: float(cell[f"gain_{n}"]) for n in GAINS}
-            p = Params(**body, **gains)
-            end, rows = follow(cell["z"].values, p, (xd[a], l0[b]), (xd[i], l0[j]), th,
+            z, p, _ = cell_gait(ds, a, b)
+            end, rows = follow(z, p, (xd[a], l0[b]), (xd[i], l0[j]), th,
                                args.steps, opts)
             rec = {"cell": [float(xd[i]), float(l0[j])],
                    "atlas_status": STATUS[int(status[i, j])],

@@ -24,6 +24,9 @@ def main(argv=None):
     ap.add_argument("--lanes", type=int, default=512)
     args = ap.parse_args(argv)
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
+
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
     import jax
 
     from ultmodel_jax.params import Params, Setpoints

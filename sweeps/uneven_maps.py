@@ -40,6 +40,9 @@ def main(argv=None):
     ap.add_argument("--out", default="docs/uneven")
     a = ap.parse_args(argv)
     use_all_cpu_cores()
+    from ultmodel_jax import compile_cache
+
+    compile_cache.configure()  # ULTMODEL_NO_CACHE=1 turns it off
     import jax.numpy as jnp
     import matplotlib
 

@@ -163,6 +163,61 @@ def test_basin_fraction_is_the_sweep_over_its_box_and_each_start_is_simulate():
         points=2, lanes=4)
 
 
+def test_largest_survived_brackets_a_threshold():
+    """The batched bisection on a known answer: survive iff value <= a threshold."""
+    from ultmodel_jax.perturbation import largest_survived
+
+    limits = [0.1234, 0.5, 0.01, -1.0]
+    calls = []
+
+    def run(pairs):
+        calls.append(len(pairs))
+        return (np.array([100 if v <= limits[g] else 7 for g, v in pairs]),
+                np.array([0 if v <= limits[g] else int(Result.TRUNK_TILT)
+                          for g, v in pairs]))
+
+    lo, hi = [0.0, 0.0, 0.02, 0.0], [0.3, 0.3, 0.3, 0.3]
+    out = largest_survived(lo, hi, run, n_steps=100, points=5, rounds=3)
+    w = 0.3 / 5 / 6**2
+    a = out[0]  # inside: a bracket around the threshold, its width the resolution
+    assert a["value"] <= 0.1234 < a["bracket"][1] and a["bracket"][1] - a["value"] <= w
+    assert a["first_fall"] == Result.TRUNK_TILT.label and not a["at_limit"]
+    assert all(v <= a["value"] or st < 100 for v, st in a["tested"].items())
+    assert out[1]["at_limit"] and out[1]["value"] == 0.3 and out[1]["bracket"] == [0.3] * 2
+    assert out[2]["base_falls"] and out[2]["value"] == 0.02  # the base itself fell
+    assert out[3]["base_falls"]
+    # round 0 for all four, then only the one open bracket
+    assert calls == [4 * 6, 5, 5]
+
+
+def test_max_drop_is_the_batched_bisection_of_simulate_runs(small):
+    """Every drop the batched bisection tried survives exactly as many steps in
+    `simulate` (the engine's solver); all drops up to the answer survived and the
+    bracket's upper end fell; a gait in a batch equals the gait alone; the atlas's
+    column is this answer."""
+    from ultmodel_jax.perturbation import max_drop, max_drops, perturbed_start
+    from ultmodel_jax.simulation import simulate
+    from ultmodel_jax.sweep import DEFAULT_OPTS
+
+    out, ds = small
+    cells, gaits = A.certified_gaits(A.open_atlas(out))
+    both = max_drops(gaits, known=A.FRACTION, lanes=4)
+    assert [A._drop_value(d) for d in both] == [float(ds["max_drop"].values[c])
+                                                for c in cells]
+    assert max_drop(*gaits[1], known=A.FRACTION, lanes=4) == both[1]
+    brackets = [d for d in both if not d["at_limit"]]
+    assert brackets  # a real bracket to check (not every drop up to 20 % survived)
+    d = brackets[0]
+    z, p, s = gaits[both.index(d)]
+    for f, steps in d["tested"].items():
+        x0, phi = perturbed_start(z, f)
+        assert int(simulate(x0, p, s, n_steps=100, phi_d0=phi,
+                            opts=DEFAULT_OPTS).steps_completed) == steps, f
+    assert all(st >= 100 for f, st in d["tested"].items() if f <= d["drop"])
+    assert d["tested"][d["bracket"][1]] < 100
+    assert 0 < d["bracket"][1] - d["drop"] <= A.DROP_RESOLUTION + 1e-12
+
+
 def test_resume_after_an_interruption_gives_the_same_file(small, tmp_path):
     out0, _ = small
     out = str(tmp_path / "r.nc")

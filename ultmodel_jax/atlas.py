@@ -25,9 +25,10 @@ set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
    simulation, and, when asked, the posture inside the band.
 
 Each certified cell also carries its robustness (`perturbed_steps`, `max_drop`: the
-largest apex-height drop survived for 100 steps, by bisection up to 20 %;
-`basin_fraction`: the fraction of the basin box of `perturbation.basin_fraction` that
-survives 100 steps, on the sweep engine) and effort
+largest apex-height drop survived for 100 steps, by a batched bisection up to 20 %
+(`fill_drop`); `basin_fraction`: the fraction of the basin box of
+`perturbation.basin_fraction` that survives 100 steps (`fill_basin`); both for all
+certified cells together on the sweep engine) and effort
 (`effort.Effort`). Progress: one JSON record per finished cell in `OUT.parts/`
 (atomic writes); the same command resumes; the netCDF file is written atomically at
 the end (docs/atlas.md).
@@ -45,7 +46,7 @@ import sys
 import numpy as np
 
 from .params import Params, Setpoints, Thresholds, as_dict, validate
-from .perturbation import BASIN_BOX, BASIN_POINTS
+from .perturbation import BASIN_BOX, BASIN_POINTS, DROP_POINTS, DROP_ROUNDS, MAX_DROP
 from .posture import PostureBand
 from .return_maps import SECTIONS
 from .solver import SolverOptions
@@ -70,8 +71,9 @@ RADIUS = 0.9
 SPEED_TOL = 0.02
 FRACTION = 0.075
 N_STEPS = 100
-MAX_DROP = 0.2
-DROP_BISECTIONS = 5
+#: `max_drop`'s bracket width at most (`perturbation.largest_survived`)
+DROP_RESOLUTION = ((MAX_DROP - FRACTION) / DROP_POINTS
+                   / (DROP_POINTS + 1) ** (DROP_ROUNDS - 1))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +157,8 @@ class AtlasSpec:
                     self.posture),
                 "max_tune": self.max_tune, "max_starts": self.max_starts,
                 "subdivisions": self.subdivisions, "basin_points": self.basin_points,
+                "max_drop": {"max": MAX_DROP, "points": DROP_POINTS,
+                             "rounds": DROP_ROUNDS},
                 "opts": self.opts.describe(),
                 # only when on: files written without it keep their configuration
                 **({"uneven": {"rough_sigma": self.rough_sigma,
@@ -176,35 +180,18 @@ def _survives(z, params, setpoints, thresholds, opts, fraction) -> int:
     return int(sim.steps_completed)
 
 
-def max_drop(z, params, setpoints, thresholds=None, opts=None, *, known: float = 0.0):
-    """The largest relative apex-height drop (up to `MAX_DROP`) from which the cycle's
-    apex survives `N_STEPS` steps: `MAX_DROP` if it survives that, else bisection in
-    `[known, MAX_DROP]` (`known`: a drop known to be survived) to within
-    `(MAX_DROP - known) / 2**DROP_BISECTIONS`; the value returned is survived."""
-    thresholds = Thresholds() if thresholds is None else thresholds
-    opts = SolverOptions() if opts is None else opts
-    if _survives(z, params, setpoints, thresholds, opts, MAX_DROP) >= N_STEPS:
-        return MAX_DROP
-    lo, hi = known, MAX_DROP
-    for _ in range(DROP_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        if _survives(z, params, setpoints, thresholds, opts, mid) >= N_STEPS:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
 def certify(params: Params, setpoints: Setpoints, thresholds: Thresholds | None = None,
             *, z0, opts: SolverOptions | None = None, posture: PostureBand | None = None,
-            robustness: bool = True) -> dict:
+            robustness: bool = True, drop: bool = True) -> dict:
     """Verify a gait from scratch: Newton from `z0` with these gains, then the checks
     of the module docstring. Returns the cell's record (JSON-ready): `status`
-    (a `STATUS` label), the cycle and, where certified and `robustness`, its robustness
-    (`max_drop`; `basin_fraction` is computed for all certified cells of an atlas
-    together, `perturbation.basin_fractions`) and effort."""
+    (a `STATUS` label), the cycle and, where certified and `robustness`, its effort
+    and (with `drop`) `max_drop` (`perturbation.max_drop` on the sweep engine; the
+    atlas computes it, and `basin_fraction`, for all its certified cells together:
+    `fill_drop`, `fill_basin`)."""
     from .cycles import CycleResult, find_limit_cycle
     from .effort import cycle_effort
+    from .perturbation import max_drops
     from .tuning import cycle_speed
 
     thresholds = Thresholds() if thresholds is None else thresholds
@@ -235,8 +222,9 @@ def certify(params: Params, setpoints: Setpoints, thresholds: Thresholds | None 
     else:
         rec["status"] = "certified"
     if rec["status"] == "certified" and robustness:
-        rec["max_drop"] = max_drop(c.z, params, setpoints, thresholds, opts,
-                                   known=FRACTION)
+        if drop:
+            rec["max_drop"] = _drop_value(max_drops([(c.z, params, setpoints)],
+                                                    thresholds, known=FRACTION)[0])
         rec.update(cycle_effort(c.z, params, setpoints, thresholds, opts=opts).as_json())
     return rec
 
@@ -260,6 +248,37 @@ def _missing(spec: AtlasSpec, records: dict, key: str):
     gaits = [(np.asarray(records[k]["z"], float), _params(spec.params, records[k]["gains"]),
               Setpoints(spec.xd_c_des[k[0]], spec.l0_des[k[1]])) for k in keys]
     return keys, gaits
+
+
+def _drop_value(d: dict) -> float:
+    """`max_drop` of a record from `perturbation.max_drops`' answer: 0 where the
+    engine's run from the 7.5 % drop fell (`base_falls`: the certifying simulation and
+    the engine disagree at the boundary)."""
+    return 0.0 if d["base_falls"] else float(d["drop"])
+
+
+def fill_drop(spec: AtlasSpec, records: dict, log=None) -> dict:
+    """`max_drop` for every certified record that lacks it: the batched bisection of
+    `perturbation.max_drops` from the 7.5 % drop (known to be survived) up to
+    `MAX_DROP`, every round for all cells in one run of the sweep engine; returns the
+    records, updated."""
+    from .perturbation import max_drops
+
+    keys, gaits = _missing(spec, records, "max_drop")
+    if not keys:
+        return records
+    if log is not None:
+        log(f"max_drop: {len(keys)} certified cells, {DROP_ROUNDS} rounds of "
+            f"{DROP_POINTS} drops each, {N_STEPS} steps, on the sweep engine")
+    drops = max_drops(gaits, spec.thresholds, known=FRACTION, max_drop=MAX_DROP,
+                      n_steps=N_STEPS, lanes=spec.basin_lanes)
+    out = dict(records)
+    for k, d in zip(keys, drops, strict=True):
+        if d["base_falls"] and log is not None:
+            log(f"max_drop: cell {k} fell on the engine from the 7.5 % drop "
+                f"({d['first_fall']}); max_drop 0")
+        out[k] = dict(records[k], max_drop=_drop_value(d))
+    return out
 
 
 def fill_basin(spec: AtlasSpec, records: dict, log=None) -> dict:
@@ -351,7 +370,7 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
         if not ok:
             continue
         rec = certify(_params(spec.params, gains), Setpoints(*s1), spec.thresholds, z0=z,
-                      opts=spec.opts, posture=spec.posture)
+                      opts=spec.opts, posture=spec.posture, drop=False)
         if rec["status"] == "falls":
             p = _params(spec.params, gains)
             try:
@@ -365,7 +384,7 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
                                         for n_ in spec.gains})
                     rec2 = certify(_params(spec.params, g2), Setpoints(*s1),
                                    spec.thresholds, z0=r.cycle_after.z, opts=spec.opts,
-                                   posture=spec.posture)
+                                   posture=spec.posture, drop=False)
                     if rec2["status"] == "certified":
                         rec = rec2
             except ValueError as e:
@@ -557,8 +576,9 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
             tick(q)
         if progress:
             n_c = sum(r["status"] == "certified" for r in records.values())
-            print(f"atlas: basin of the {n_c} certified cells on the sweep engine ...",
-                  file=sys.stderr, flush=True)
+            print(f"atlas: max_drop and basin of the {n_c} certified cells on the sweep "
+                  f"engine ...", file=sys.stderr, flush=True)
+        records = fill_drop(spec, records, log)
         records = fill_basin(spec, records, log)
         if spec.uneven:
             if progress:
@@ -613,8 +633,10 @@ _FLOATS = {
     "mean_theta": ("time-weighted mean trunk inclination", "rad"),
     "min_theta": ("least trunk inclination over the period", "rad"),
     "max_theta": ("largest trunk inclination over the period", "rad"),
-    "max_drop": (f"largest relative apex-height drop survived for {N_STEPS} steps "
-                 f"(bisection, up to {MAX_DROP})", "1"),
+    "max_drop": (f"largest relative apex-height drop survived for {N_STEPS} steps, "
+                 f"it and every smaller drop tried (batched bisection from {FRACTION} "
+                 f"up to {MAX_DROP}, to within "
+                 f"{DROP_RESOLUTION:.4f}; 0: the engine's run from {FRACTION} fell)", "1"),
     "basin_fraction": ("fraction of the basin box's starts that survive "
                        f"{N_STEPS} steps (attribute basin_box)", "1"),
     "max_step_down": (f"largest step down survived for {N_STEPS} steps (uneven; NaN: "
@@ -756,7 +778,35 @@ def open_atlas(path: str):
                        title="ULT-model stable-gait atlas", variable="certified")
 
 
-__all__ = ["CODE", "STATUS", "AtlasInterrupted", "AtlasSpec", "atlas", "certify",
-           "fill_basin", "fill_uneven", "max_drop", "open_atlas", "seed_cells",
+def file_thresholds(ds) -> Thresholds:
+    """The thresholds an atlas file was made with (its `param_*` attributes)."""
+    from .params import THRESHOLD_NAMES
+
+    return Thresholds(**{n: float(ds.attrs[f"param_{n}"]) for n in THRESHOLD_NAMES})
+
+
+def cell_gait(ds, i: int, j: int):
+    """`(z, params, setpoints)` of cell `(i, j)` of an atlas file: its cycle, its gains
+    on the file's body (`param_*` attributes) and its set-point."""
+    from .params import PARAM_NAMES
+
+    cell = ds.isel(xd_c_des=int(i), l0_des=int(j))
+    body = {n: float(ds.attrs[f"param_{n}"]) for n in PARAM_NAMES if n not in GAINS}
+    gains = {n: float(cell[f"gain_{n}"]) for n in GAINS}
+    return (np.asarray(cell["z"].values, float), Params(**body, **gains),
+            Setpoints(float(cell["xd_c_des"]), float(cell["l0_des"])))
+
+
+def certified_gaits(ds):
+    """`(cells, gaits)` of an atlas file's certified cells: `(i, j)` each and
+    `cell_gait` of each."""
+    cert = ds["certified"].values.astype(bool)
+    cells = [(int(i), int(j)) for i, j in zip(*np.nonzero(cert), strict=True)]
+    return cells, [cell_gait(ds, i, j) for i, j in cells]
+
+
+__all__ = ["CODE", "STATUS", "AtlasInterrupted", "AtlasSpec", "atlas", "cell_gait",
+           "certified_gaits", "certify", "file_thresholds",
+           "fill_basin", "fill_drop", "fill_uneven", "open_atlas", "seed_cells",
            "to_dataset", "waves"]
 

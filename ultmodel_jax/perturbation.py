@@ -147,7 +147,112 @@ def basin_fraction(z_apex, params: Params, setpoints: Setpoints,
                                  n_steps=n_steps, lanes=lanes)[0])
 
 
+def largest_survived(lo, hi, run, *, n_steps: int, points: int, rounds: int) -> list:
+    """Batched bisection for many items at once: for item `g`, the largest value `v` in
+    `[lo[g], hi[g]]` such that `v` and every smaller value tried survived `n_steps`
+    steps. Round 0 tries `lo[g]` and `points` values up to `hi[g]`; each later round
+    tries `points` values strictly inside the bracket left (its upper end fell).
+    `run(pairs)`, `pairs` a list of `(g, value)`, runs them all (one engine run) and
+    returns `(steps, result codes)` in that order. Returns per item `{"value",
+    "bracket": [survived, first fall], "first_fall": label or None, "at_limit": True
+    if no value up to `hi` fell, "base_falls": True if `lo` itself fell (then
+    `value` is `lo`), "tested": {value: steps}}`. The bracket's width is at most
+    `(hi - lo) / points / (points + 1)**(rounds - 1)`."""
+    import numpy as np
+
+    for name, v in (("points", points), ("rounds", rounds), ("n_steps", n_steps)):
+        if not (isinstance(v, (int, np.integer)) and v >= 1):
+            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+    st = [{"lo": float(a), "hi": float(b), "tested": {}, "first": None,
+           "at_limit": False, "base_falls": False, "open": True}
+          for a, b in zip(lo, hi, strict=True)]
+    for r in range(rounds):
+        todo = [g for g, d in enumerate(st) if d["open"]]
+        if not todo:
+            break
+        vs = {g: (np.linspace(st[g]["lo"], st[g]["hi"], points + 1) if r == 0
+                  else np.linspace(st[g]["lo"], st[g]["hi"], points + 2)[1:-1])
+              for g in todo}
+        steps, codes = run([(g, float(v)) for g in todo for v in vs[g]])
+        at = 0
+        for g in todo:
+            v = vs[g]
+            sg, cg = np.asarray(steps[at:at + len(v)]), np.asarray(codes[at:at + len(v)])
+            at += len(v)
+            d = st[g]
+            d["tested"].update({float(a): int(b) for a, b in zip(v, sg, strict=True)})
+            ok = sg >= n_steps
+            if r == 0 and not ok[0]:
+                d.update(hi=d["lo"], first=Result(int(cg[0])).label, base_falls=True,
+                         open=False)
+                continue
+            fails = np.nonzero(~ok)[0]
+            if len(fails) == 0:
+                if r == 0:
+                    d.update(lo=d["hi"], at_limit=True, open=False)
+                else:
+                    d["lo"] = float(v[-1])
+                continue
+            f = int(fails[0])
+            d["first"] = Result(int(cg[f])).label
+            d["lo"], d["hi"] = (float(v[f - 1]) if f > 0 else d["lo"]), float(v[f])
+    return [{"value": d["lo"], "bracket": [d["lo"], d["lo"] if d["at_limit"] else d["hi"]],
+             "first_fall": None if d["at_limit"] else d["first"],
+             "at_limit": d["at_limit"], "base_falls": d["base_falls"],
+             "tested": d["tested"]} for d in st]
+
+
+#: `max_drop`: drops tried up to `MAX_DROP`, `DROP_POINTS` per round, `DROP_ROUNDS`
+#: rounds (from the paper's 7.5 %: to within 0.125 / 7 / 8 = 0.0022)
+MAX_DROP = 0.2
+DROP_POINTS = 7
+DROP_ROUNDS = 2
+
+
+def max_drops(gaits, thresholds: Thresholds | None = None, *, known: float = 0.0,
+              max_drop: float = MAX_DROP, n_steps: int = 100, points: int = DROP_POINTS,
+              rounds: int = DROP_ROUNDS, lanes: int = 128, opts=None) -> list:
+    """The largest relative apex-height drop (the apex's `y_c` lowered by that
+    fraction, `perturbed_start`) from which each gait `(z_apex, params, setpoints)`
+    of `gaits` survives `n_steps` steps, up to `max_drop`: `largest_survived` from
+    `known` (a drop known to be survived; it is tried too), every round for all gaits
+    in one run of the sweep engine (`sweep.run_starts`, solver `opts`, default
+    `sweep.DEFAULT_OPTS`). Returns per gait `{"drop", "bracket", "first_fall",
+    "at_limit", "base_falls", "tested"}` (`largest_survived`; `drop` is its value)."""
+    import numpy as np
+
+    from .params import stack_rows
+    from .sweep import run_starts
+
+    if not (0.0 <= known < max_drop < 1.0):
+        raise ValueError(f"max_drop: need 0 <= known < max_drop < 1, got known={known!r}, "
+                         f"max_drop={max_drop!r}")
+    gaits = list(gaits)
+    thresholds = Thresholds() if thresholds is None else thresholds
+
+    def run(pairs):
+        starts = [perturbed_start(gaits[g][0], v) for g, v in pairs]
+        x0 = np.stack([np.asarray(x) for x, _ in starts])
+        phi = np.asarray([float(ph) for _, ph in starts])
+        p = stack_rows(gaits[g][1] for g, _ in pairs)
+        s = stack_rows(gaits[g][2] for g, _ in pairs)
+        res, _ = run_starts(p, s, thresholds, x0, phi, n_steps=n_steps, opts=opts,
+                            lanes=lanes)
+        return res["steps"], res["result"]
+
+    out = largest_survived([known] * len(gaits), [max_drop] * len(gaits), run,
+                           n_steps=n_steps, points=points, rounds=rounds)
+    return [dict(drop=d.pop("value"), **d) for d in out]
+
+
+def max_drop(z_apex, params: Params, setpoints: Setpoints,
+             thresholds: Thresholds | None = None, **kw) -> dict:
+    """`max_drops` for one gait."""
+    return max_drops([(z_apex, params, setpoints)], thresholds, **kw)[0]
+
+
 __all__ = ["BASIN_BOX", "BASIN_POINTS", "FRACTION", "basin_fraction", "basin_fractions",
-           "basin_offsets", "basin_starts",
+           "basin_offsets", "basin_starts", "largest_survived", "max_drop", "max_drops",
+           "MAX_DROP",
            "perturb_apex", "perturbed_start", "perturbed_survival", "raise_apex",
            "survival_check"]

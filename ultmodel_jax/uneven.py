@@ -118,57 +118,29 @@ def max_steps(gaits, thresholds: Thresholds | None = None, *, up: bool = False,
     """`max_step` for each gait `(z, params, setpoints)` of `gaits`, every round of
     the bisection for all gaits in one run of the engine (the same answers as one
     gait at a time: the engine's results do not depend on the schedule)."""
+    from .perturbation import largest_survived
+
     thresholds = Thresholds() if thresholds is None else thresholds
-    for name, v, ok in (("points", points, isinstance(points, int) and points >= 1),
-                        ("rounds", rounds, isinstance(rounds, int) and rounds >= 1),
-                        ("max_height", max_height, max_height > 0),
-                        ("n_steps", n_steps, isinstance(n_steps, int) and n_steps >= 1)):
-        if not ok:
-            want = "> 0" if name == "max_height" else "an int >= 1"
-            raise ValueError(f"max_step: {name} must be {want}, got {v!r}")
+    if not max_height > 0:
+        raise ValueError(f"max_step: max_height must be > 0, got {max_height!r}")
+    for name, v in (("points", points), ("rounds", rounds), ("n_steps", n_steps)):
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"max_step: {name} must be an int >= 1, got {v!r}")
     gaits = list(gaits)
     sign = 1.0 if up else -1.0
-    st = [{"x_e": edge_position(z, p, s, thresholds, opts), "lo": 0.0,
-           "hi": float(max_height), "tested": {}, "first": None, "at_limit": False,
-           "flat_falls": False, "open": True} for z, p, s in gaits]
-    for r in range(rounds):
-        # round 0: 0 and `points` heights up to `max_height`; then `points` heights
-        # strictly inside each open bracket (its upper end is known to fall)
-        todo = [g for g in range(len(gaits)) if st[g]["open"]]
-        if not todo:
-            break
-        hs = {g: (np.linspace(st[g]["lo"], st[g]["hi"], points + 1) if r == 0
-                  else np.linspace(st[g]["lo"], st[g]["hi"], points + 2)[1:-1])
-              for g in todo}
-        rows = [gaits[g] for g in todo for _ in hs[g]]
-        terrains = [Terrain.step(st[g]["x_e"], sign * h) for g in todo for h in hs[g]]
-        steps, codes = _survive(rows, thresholds, terrains, n_steps, lanes, opts)
-        at = 0
-        for g in todo:
-            h = hs[g]
-            sg, cg = steps[at:at + len(h)], codes[at:at + len(h)]
-            at += len(h)
-            d = st[g]
-            d["tested"].update({float(a): int(b) for a, b in zip(h, sg, strict=True)})
-            ok = sg >= n_steps
-            if r == 0 and not ok[0]:
-                d.update(lo=0.0, hi=0.0, first=Result(int(cg[0])).label,
-                         flat_falls=True, open=False)
-                continue
-            fails = np.nonzero(~ok)[0]
-            if len(fails) == 0:
-                if r == 0:
-                    d.update(lo=d["hi"], at_limit=True, open=False)
-                else:
-                    d["lo"] = float(h[-1])
-                continue
-            f = int(fails[0])
-            d["first"] = Result(int(cg[f])).label
-            d["lo"], d["hi"] = (float(h[f - 1]) if f > 0 else d["lo"]), float(h[f])
-    return [{"height": d["lo"], "bracket": [d["lo"], d["lo"] if d["at_limit"] else d["hi"]],
-             "edge_x": d["x_e"], "first_fall": None if d["at_limit"] else d["first"],
-             "at_limit": d["at_limit"], "tested": d["tested"],
-             "flat_falls": d["flat_falls"]} for d in st]
+    x_e = [edge_position(z, p, s, thresholds, opts) for z, p, s in gaits]
+
+    def run(pairs):  # round 0 tries 0 (flat ground) too
+        return _survive([gaits[g] for g, _ in pairs], thresholds,
+                        [Terrain.step(x_e[g], sign * h) for g, h in pairs], n_steps,
+                        lanes, opts)
+
+    out = largest_survived([0.0] * len(gaits), [float(max_height)] * len(gaits), run,
+                           n_steps=n_steps, points=points, rounds=rounds)
+    return [{"height": d["value"], "bracket": d["bracket"], "edge_x": x,
+             "first_fall": d["first_fall"], "at_limit": d["at_limit"],
+             "tested": d["tested"], "flat_falls": d["base_falls"]}
+            for d, x in zip(out, x_e, strict=True)]
 
 
 def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
