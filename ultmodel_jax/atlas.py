@@ -257,6 +257,21 @@ def _drop_value(d: dict) -> float:
     return 0.0 if d["base_falls"] else float(d["drop"])
 
 
+def _fill(spec: AtlasSpec, records: dict, key: str, log, what, compute) -> dict:
+    """Add `compute(gaits)` (one dict of new fields per gait) to every certified record
+    without `key` (`_missing`), logging `what(number of cells)` first; returns the
+    records, updated."""
+    keys, gaits = _missing(spec, records, key)
+    if not keys:
+        return records
+    if log is not None:
+        log(what(len(keys)))
+    out = dict(records)
+    for k, fields in zip(keys, compute(gaits), strict=True):
+        out[k] = dict(records[k], **fields)
+    return out
+
+
 def fill_drop(spec: AtlasSpec, records: dict, log=None) -> dict:
     """`max_drop` for every certified record that lacks it: the batched bisection of
     `perturbation.max_drops` from the 7.5 % drop (known to be survived) up to
@@ -264,21 +279,18 @@ def fill_drop(spec: AtlasSpec, records: dict, log=None) -> dict:
     records, updated."""
     from .perturbation import max_drops
 
-    keys, gaits = _missing(spec, records, "max_drop")
-    if not keys:
-        return records
-    if log is not None:
-        log(f"max_drop: {len(keys)} certified cells, {DROP_ROUNDS} rounds of "
-            f"{DROP_POINTS} drops each, {N_STEPS} steps, on the sweep engine")
-    drops = max_drops(gaits, spec.thresholds, known=FRACTION, max_drop=MAX_DROP,
-                      n_steps=N_STEPS, lanes=spec.basin_lanes)
-    out = dict(records)
-    for k, d in zip(keys, drops, strict=True):
-        if d["base_falls"] and log is not None:
-            log(f"max_drop: cell {k} fell on the engine from the 7.5 % drop "
-                f"({d['first_fall']}); max_drop 0")
-        out[k] = dict(records[k], max_drop=_drop_value(d))
-    return out
+    def compute(gaits):
+        drops = max_drops(gaits, spec.thresholds, known=FRACTION, max_drop=MAX_DROP,
+                          n_steps=N_STEPS, lanes=spec.basin_lanes)
+        for d in drops:
+            if d["base_falls"] and log is not None:
+                log(f"max_drop: a cell fell on the engine from the 7.5 % drop "
+                    f"({d['first_fall']}); max_drop 0")
+        return [{"max_drop": _drop_value(d)} for d in drops]
+
+    return _fill(spec, records, "max_drop", log, lambda n: (
+        f"max_drop: {n} certified cells, {DROP_ROUNDS} rounds of {DROP_POINTS} drops "
+        f"each, {N_STEPS} steps, on the sweep engine"), compute)
 
 
 def fill_basin(spec: AtlasSpec, records: dict, log=None) -> dict:
@@ -286,18 +298,14 @@ def fill_basin(spec: AtlasSpec, records: dict, log=None) -> dict:
     the sweep engine (`perturbation.basin_fractions`); returns the records, updated."""
     from .perturbation import basin_fractions
 
-    keys, cycles = _missing(spec, records, "basin_fraction")
-    if not keys:
-        return records
-    if log is not None:
-        log(f"basin: {len(keys)} certified cells, {spec.basin_points}**3 starts each, "
-            f"{N_STEPS} steps, one run of the sweep engine")
-    fr = basin_fractions(cycles, spec.thresholds, points=spec.basin_points,
-                         n_steps=N_STEPS, lanes=spec.basin_lanes)
-    out = dict(records)
-    for k, f in zip(keys, fr, strict=True):
-        out[k] = dict(records[k], basin_fraction=float(f))
-    return out
+    def compute(gaits):
+        fr = basin_fractions(gaits, spec.thresholds, points=spec.basin_points,
+                             n_steps=N_STEPS, lanes=spec.basin_lanes)
+        return [{"basin_fraction": float(f)} for f in fr]
+
+    return _fill(spec, records, "basin_fraction", log, lambda n: (
+        f"basin: {n} certified cells, {spec.basin_points}**3 starts each, {N_STEPS} "
+        f"steps, one run of the sweep engine"), compute)
 
 
 def fill_uneven(spec: AtlasSpec, records: dict, log=None, *, n_steps: int = N_STEPS,
@@ -309,22 +317,19 @@ def fill_uneven(spec: AtlasSpec, records: dict, log=None, *, n_steps: int = N_ST
     returns the records, updated."""
     from .uneven import max_steps, rough_survivals
 
-    keys, gaits = _missing(spec, records, "rough_survival")
-    if not keys:
-        return records
-    if log is not None:
-        log(f"uneven ground: {len(keys)} certified cells, steps down and up and "
-            f"{spec.rough_seeds} rough grounds of {spec.rough_sigma} m, {n_steps} steps")
-    kw = dict(n_steps=n_steps, points=points, rounds=rounds, lanes=lanes)
-    down = max_steps(gaits, spec.thresholds, up=False, **kw)
-    up = max_steps(gaits, spec.thresholds, up=True, **kw)
-    rough = rough_survivals(gaits, spec.rough_sigma, seeds=spec.rough_seeds,
-                            n_steps=n_steps, thresholds=spec.thresholds, lanes=lanes)
-    out = dict(records)
-    for k, d, u, r in zip(keys, down, up, rough, strict=True):
-        out[k] = dict(records[k], max_step_down=d["height"], max_step_up=u["height"],
-                      rough_survival=r["probability"])
-    return out
+    def compute(gaits):
+        kw = dict(n_steps=n_steps, points=points, rounds=rounds, lanes=lanes)
+        down = max_steps(gaits, spec.thresholds, up=False, **kw)
+        up = max_steps(gaits, spec.thresholds, up=True, **kw)
+        rough = rough_survivals(gaits, spec.rough_sigma, seeds=spec.rough_seeds,
+                                n_steps=n_steps, thresholds=spec.thresholds, lanes=lanes)
+        return [{"max_step_down": d["height"], "max_step_up": u["height"],
+                 "rough_survival": r["probability"]}
+                for d, u, r in zip(down, up, rough, strict=True)]
+
+    return _fill(spec, records, "rough_survival", log, lambda n: (
+        f"uneven ground: {n} certified cells, steps down and up and {spec.rough_seeds} "
+        f"rough grounds of {spec.rough_sigma} m, {n_steps} steps"), compute)
 
 
 def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
