@@ -147,6 +147,26 @@ def basin_fraction(z_apex, params: Params, setpoints: Setpoints,
                                  n_steps=n_steps, lanes=lanes)[0])
 
 
+def run_apexes(rows, thresholds: Thresholds, *, n_steps: int, lanes: int, opts=None):
+    """Run each row `(z_apex, params, setpoints)` from its apex point (flight,
+    `apex_to_state`) for `n_steps` steps, all rows in one run of the sweep engine
+    (`sweep.run_starts`; each row its own parameters); returns `(steps, result
+    codes)`, numpy arrays."""
+    import numpy as np
+
+    from .params import stack_rows
+    from .sweep import run_starts
+
+    starts = [apex_to_state(jnp.asarray(z, jnp.float64)) for z, _, _ in rows]
+    x0 = np.stack([np.asarray(x) for x, _ in starts])
+    phi = np.asarray([float(ph) for _, ph in starts])
+    p = stack_rows(r[1] for r in rows)
+    s = stack_rows(r[2] for r in rows)
+    res, _ = run_starts(p, s, thresholds, x0, phi, n_steps=n_steps, opts=opts,
+                        lanes=lanes)
+    return res["steps"], res["result"]
+
+
 def largest_survived(lo, hi, run, *, n_steps: int, points: int, rounds: int) -> list:
     """Batched bisection for many items at once: for item `g`, the largest value `v` in
     `[lo[g], hi[g]]` such that `v` and every smaller value tried survived `n_steps`
@@ -219,11 +239,6 @@ def max_drops(gaits, thresholds: Thresholds | None = None, *, known: float = 0.0
     in one run of the sweep engine (`sweep.run_starts`, solver `opts`, default
     `sweep.DEFAULT_OPTS`). Returns per gait `{"drop", "bracket", "first_fall",
     "at_limit", "base_falls", "tested"}` (`largest_survived`; `drop` is its value)."""
-    import numpy as np
-
-    from .params import stack_rows
-    from .sweep import run_starts
-
     if not (0.0 <= known < max_drop < 1.0):
         raise ValueError(f"max_drop: need 0 <= known < max_drop < 1, got known={known!r}, "
                          f"max_drop={max_drop!r}")
@@ -231,14 +246,9 @@ def max_drops(gaits, thresholds: Thresholds | None = None, *, known: float = 0.0
     thresholds = Thresholds() if thresholds is None else thresholds
 
     def run(pairs):
-        starts = [perturbed_start(gaits[g][0], v) for g, v in pairs]
-        x0 = np.stack([np.asarray(x) for x, _ in starts])
-        phi = np.asarray([float(ph) for _, ph in starts])
-        p = stack_rows(gaits[g][1] for g, _ in pairs)
-        s = stack_rows(gaits[g][2] for g, _ in pairs)
-        res, _ = run_starts(p, s, thresholds, x0, phi, n_steps=n_steps, opts=opts,
-                            lanes=lanes)
-        return res["steps"], res["result"]
+        return run_apexes([(perturb_apex(jnp.asarray(gaits[g][0], jnp.float64), v),
+                            gaits[g][1], gaits[g][2]) for g, v in pairs], thresholds,
+                          n_steps=n_steps, lanes=lanes, opts=opts)
 
     out = largest_survived([known] * len(gaits), [max_drop] * len(gaits), run,
                            n_steps=n_steps, points=points, rounds=rounds)
@@ -253,6 +263,6 @@ def max_drop(z_apex, params: Params, setpoints: Setpoints,
 
 __all__ = ["BASIN_BOX", "BASIN_POINTS", "FRACTION", "basin_fraction", "basin_fractions",
            "basin_offsets", "basin_starts", "largest_survived", "max_drop", "max_drops",
-           "MAX_DROP",
+           "MAX_DROP", "run_apexes",
            "perturb_apex", "perturbed_start", "perturbed_survival", "raise_apex",
            "survival_check"]

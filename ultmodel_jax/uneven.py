@@ -79,21 +79,12 @@ def edge_position(z, params: Params, setpoints: Setpoints,
 def _survive(rows, thresholds, terrains, n_steps, lanes, opts):
     """Run each row `(z, params, setpoints)` from its apex on its terrain of
     `terrains` (same number of breakpoints), all rows in one run of the engine (each
-    row its own parameters); returns `(steps, result codes)`."""
-    import jax.numpy as jnp
+    row its own parameters, `perturbation.run_apexes`); returns `(steps, result
+    codes)`."""
+    from .perturbation import run_apexes
 
-    from .params import stack_rows
-    from .return_maps import apex_to_state
-    from .sweep import run_starts
-
-    starts = [apex_to_state(jnp.asarray(z, jnp.float64)) for z, _, _ in rows]
-    x0 = np.stack([np.asarray(x) for x, _ in starts])
-    phi = np.asarray([float(ph) for _, ph in starts])
-    p = stack_rows(r[1] for r in rows)
-    s = stack_rows(r[2] for r in rows)
     th = dataclasses.replace(thresholds, terrain=stack(terrains))
-    res, _ = run_starts(p, s, th, x0, phi, n_steps=n_steps, opts=opts, lanes=lanes)
-    return res["steps"], res["result"]
+    return run_apexes(rows, th, n_steps=n_steps, lanes=lanes, opts=opts)
 
 
 def max_step(z, params: Params, setpoints: Setpoints,
