@@ -136,3 +136,35 @@ def test_equinox_checks_are_nan_so_derivative_programs_can_be_cached():
     hlo = jax.jit(jax.jacfwd(lambda z: apex_map(z, p, s).z)).lower(
         jnp.asarray(STABLE_GUESS)).as_text()
     assert "callback" not in hlo.lower()
+
+
+_NEWTON_RUN = """
+import json, sys
+import ultmodel_jax as u
+from ultmodel_jax import compile_cache, cycles
+from ultmodel_jax.starts import STABLE_GUESS, STABLE_PARAMS, STABLE_SETPOINT
+compile_cache.configure(sys.argv[1])
+c = u.find_limit_cycle(u.Params(**STABLE_PARAMS), u.Setpoints(*STABLE_SETPOINT),
+                       z0=STABLE_GUESS, posture=False)
+print(json.dumps({"z": c.z.tolist(), "rho": c.spectral_radius,
+                  "traces": cycles.TRACES["newton"], "loads": cycles.LOADS["newton"]}))
+"""
+
+
+def test_newton_program_loads_in_a_fresh_process_without_tracing(tmp_path):
+    # the library's Newton program (`cycles._program`) goes through the program cache:
+    # a second process loads it whole (no tracing: the warm `ultmodel fixed-point`)
+    # and gets the same cycle. A loaded program that calls LAPACK (Newton's LU solve,
+    # the multipliers) crashed the process before its kernels were initialised.
+    import json
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    run = [json.loads(subprocess.run(
+        [sys.executable, "-c", _NEWTON_RUN, str(tmp_path)], env=env, capture_output=True,
+        text=True, check=True).stdout.splitlines()[-1]) for _ in range(2)]
+    assert (run[0]["traces"], run[0]["loads"]) == (1, 0)
+    assert (run[1]["traces"], run[1]["loads"]) == (0, 1)
+    assert run[1]["z"] == run[0]["z"] and run[1]["rho"] == run[0]["rho"] < 1.0
+    assert len(os.listdir(tmp_path / "programs")) == 1

@@ -117,4 +117,4 @@ def test_new_values_do_not_recompile_newton(cycle):
     c2 = find_limit_cycle(u.Params(c=3810.0, K=0.16), u.Setpoints(2.55, 0.051),
                           z0=cycle.z)
     assert c2.result == CycleResult.CONVERGED
-    assert n >= 1 and cycles.TRACES["newton"] == n
+    assert n + cycles.LOADS["newton"] >= 1 and cycles.TRACES["newton"] == n

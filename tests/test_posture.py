@@ -102,5 +102,5 @@ def test_new_values_do_not_retrace_the_posture_program():
     n = cycles.TRACES["posture"]
     po = pst.cycle_posture(np.asarray(STABLE_GUESS) * 1.0001,
                            u.Params(c=3810.0, d_vpp=0.1), u.Setpoints(2.51, 0.05))
-    assert n >= 1 and cycles.TRACES["posture"] == n
+    assert n + cycles.LOADS["posture"] >= 1 and cycles.TRACES["posture"] == n
     assert np.isfinite(float(po.mean_theta))

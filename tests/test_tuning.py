@@ -22,6 +22,7 @@ import pytest
 from helpers import strict_json
 
 import ultmodel_jax as u
+from ultmodel_jax import cycles
 from ultmodel_jax import tuning as tn
 from ultmodel_jax.cycles import find_limit_cycle
 from ultmodel_jax.posture import PostureBand, cycle_posture
@@ -84,6 +85,11 @@ def _richardson(f, u0, h):
     return np.stack(cols, axis=-1)
 
 
+def _n_programs():
+    # the tuning objective's programs this process traced or loaded from the cache
+    return cycles.TRACES["tune_objective"] + cycles.LOADS["tune_objective"]
+
+
 def test_objective_gradient_matches_finite_differences(cycle):
     prob = tn.make_problem(P, S, gains=GAINS, objective=OB_ALL)
     u0 = np.zeros(len(GAINS))
@@ -104,14 +110,15 @@ def test_objective_gradient_matches_finite_differences(cycle):
         return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0].z
 
     h = 1e-4
-    n_programs = tn._value_and_grad._cached._cache_size()
+    n_programs = _n_programs()
+    assert n_programs >= 1
     fd = _richardson(obj, u0, h)
     # other gain values (u) and another problem of the same structure (other
     # parameter and set-point values) run the same program
     other = tn.make_problem(u.Params(c=3810.0), u.Setpoints(2.51, 0.05), gains=GAINS,
                             objective=OB_ALL)
     tn._value_and_grad(other, jnp.asarray(u0), jnp.asarray(cycle.z))
-    assert tn._value_and_grad._cached._cache_size() == n_programs
+    assert _n_programs() == n_programs
     g = np.asarray(grad)
     assert np.all(np.abs(g) > 1e-3)  # every gain matters here
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))
@@ -123,9 +130,9 @@ def test_objective_gradient_matches_finite_differences(cycle):
 def test_posture_term_and_its_gradient(cycle):
     prob = tn.make_problem(P, S, gains=GAINS, objective=OB_POSTURE)
     u0 = np.zeros(len(GAINS))
-    n_programs = tn._value_and_grad._cached._cache_size()
+    n_programs = _n_programs()
     aux, grad, _ = tn._value_and_grad(prob, jnp.asarray(u0), jnp.asarray(cycle.z))
-    assert tn._value_and_grad._cached._cache_size() == n_programs  # OB_ALL's program
+    assert _n_programs() == n_programs  # OB_ALL's program
     # the term is the band's squared violations in units of POSTURE_SCALE, from the
     # cycle's posture (the same numbers as the cycle's own record)
     po = aux.posture

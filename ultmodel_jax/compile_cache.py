@@ -115,6 +115,20 @@ def _key(name: str, args, device, extra) -> str:
                           ).hexdigest()
 
 
+def _initialize_kernels():
+    """Make the LAPACK kernels that a program may call (linear solves, eigenvalues)
+    ready, as lowering a program that uses them does: a loaded program that calls one
+    before this crashed the process (measured with jax 0.10.2 on CPU: Newton's program,
+    loaded in a fresh process, died with a segmentation fault). `jax.export` does the
+    same when it loads a program."""
+    try:
+        from jax._src.lax import linalg
+
+        linalg.initialize_lapack()
+    except Exception:  # noqa: BLE001  (another JAX: its loader is then on its own)
+        pass
+
+
 def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lock=None):
     """`jitted.lower(*args).compile()` (`args` placed on `device`), through the program
     cache when it is on. Returns `(compiled, loaded)`; `loaded`: it came from disk (no
@@ -136,6 +150,7 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
         path = os.path.join(d, "programs", _key(name, args, device, extra) + ".pkl")
         if os.path.exists(path):
             try:
+                _initialize_kernels()
                 with open(path, "rb") as f:
                     blob, in_ex, out_ex = pickle.load(f)
                 in_tree = jax.tree_util.tree_structure(in_ex)

@@ -101,20 +101,31 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
 
 # The library's own Newton calls (`find_limit_cycle`, `find_cycles`, continuation) run
 # one jitted program per static configuration (section, solver options, tolerance,
-# step limit), counted in `TRACES` (tests: new values never retrace). JAX's
-# persistent cache stores them across processes because the package runs equinox's
-# checks as NaNs (`EQX_ON_ERROR=nan`, set on import): with equinox's default, the
-# derivative of diffrax's event root finder holds two Python callbacks, and no cache
-# stores a program with callbacks (docs/developer.md).
-#: how often each program was traced
+# step limit), counted in `TRACES` (tests: new values never retrace), and loaded
+# whole from the program cache where it has them (`LOADS`). The caches can store them
+# because the package runs equinox's checks as NaNs (`EQX_ON_ERROR=nan`, set on
+# import): with equinox's default, the derivative of diffrax's event root finder holds
+# two Python callbacks, and no cache stores a program with callbacks
+# (docs/developer.md).
+#: how often each program was traced (in this process)
 TRACES = {"newton": 0, "multi_newton": 0, "posture": 0, "effort": 0, "speed": 0,
-          "rough_hits": 0}
+          "rough_hits": 0, "tune_objective": 0}
+#: how often each program was loaded whole from the program cache (no tracing)
+LOADS = {name: 0 for name in TRACES}
 _JITTED = {}  # (name, static configuration) -> jitted function
+_COMPILED = {}  # (name, static, argument tree and types) -> compiled program
 _LOCK = threading.Lock()
 
 
 def _program(name, static, fn, args):
-    """`fn(*args)` through one `jax.jit` per `(name, static)`."""
+    """`fn(*args)` through one `jax.jit` per `(name, static)`, compiled once per
+    argument structure and types, and through the program cache
+    (`compile_cache.compile_program`) when it is on: a process that finds the program
+    there loads it without tracing (tracing Newton takes about 10 s, more than the
+    rest of a warm `ultmodel fixed-point`). Inside a transformation (tracer
+    arguments) the jitted function is called as it is."""
+    from . import compile_cache
+
     with _LOCK:
         jitted = _JITTED.get((name, static))
         if jitted is None:
@@ -123,7 +134,29 @@ def _program(name, static, fn, args):
                 return fn(*a)
 
             jitted = _JITTED[(name, static)] = jax.jit(traced)
-    return jitted(*args)
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+        return jitted(*args)
+    leaves = [jnp.asarray(leaf) for leaf in leaves]
+    args = jax.tree_util.tree_unflatten(tree, leaves)
+    devices = {d for leaf in leaves if leaf.committed for d in leaf.devices()}
+    if len(devices) > 1:
+        return jitted(*args)
+    device = devices.pop() if devices else jax.devices()[0]
+    sig = (name, static, tree, device.id,
+           tuple((leaf.shape, str(leaf.dtype), leaf.weak_type) for leaf in leaves))
+    compiled = _COMPILED.get(sig)
+    if compiled is None:  # (two threads may both compile it: the first one is kept)
+        extra = repr(static)
+        if " at 0x" in extra:  # a static part without a stable text: no disk cache
+            compiled, loaded = jitted.lower(*args).compile(), False
+        else:
+            compiled, loaded = compile_cache.compile_program(f"cycles.{name}", jitted,
+                                                             args, device, extra)
+        with _LOCK:
+            LOADS[name] += loaded
+            compiled = _COMPILED.setdefault(sig, compiled)
+    return compiled(*args)
 
 
 def _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_steps):

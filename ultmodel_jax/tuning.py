@@ -451,9 +451,17 @@ class _Problem(eqx.Module):
         return aux, grad, dz
 
 
-@eqx.filter_jit
 def _value_and_grad(problem, u, z0):
-    return problem.value_and_grad(u, z0)
+    """`problem.value_and_grad(u, z0)`, one compiled program per problem structure
+    (its array leaves are arguments), through `cycles._program`
+    (`cycles.TRACES["tune_objective"]`): loaded from the program cache in a new
+    process, it is not traced again (about a minute on this project's machine)."""
+    from .cycles import _program
+
+    dyn, static = eqx.partition(problem, eqx.is_array)
+    return _program("tune_objective", static,
+                    lambda d, uu, zz: eqx.combine(d, static).value_and_grad(uu, zz),
+                    (dyn, u, z0))
 
 
 def evaluate(problem: _Problem, u, z0):
