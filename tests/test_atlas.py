@@ -457,3 +457,69 @@ def test_sweep_on_a_schedule_runs_each_cell_on_its_gains(small):
         assert res[i] == int(ref["result"].values[0, 0])
     with pytest.raises(ValueError, match="do not also sweep c"):
         steps_to_fall({"xd_c_des": [4.8], "c": [1000.0, 2000.0]}, schedule=sch, **kw)
+
+
+def test_screen_cell_certifies_from_a_screened_box_and_certify_agrees(monkeypatch):
+    # the screen pass end to end on a box of +-0.5 % around a certified gait's gains
+    # (so that 8 samples find survivors): screen on the engine, Newton, tuning, then
+    # the independent certification; its record equals `certify` run again
+    from ultmodel_jax import screen
+
+    pr = get(SEED)
+    box = {n: (v * 0.995, v * 1.005, "linear") if v > 0 else (v - 1e-3, v + 1e-3,
+                                                                 "linear")
+           for n, v in pr.gains.items() if n in screen.DEFAULT_BOX}
+    monkeypatch.setattr(screen, "DEFAULT_BOX", box)
+    spec = A.AtlasSpec(xd_c_des=pr.setpoint[:1], l0_des=pr.setpoint[1:], seeds=(SEED,),
+                       basin_lanes=4, screen=8, max_tune=5)
+    rec = A.screen_cell(spec, pr.setpoint)
+    assert rec["status"] == "certified" and rec["start"] == "screen"
+    assert rec["screen"]["survivors"] >= 1 and rec["screen"]["cycles"] >= 1
+    for n, (lo, hi, _) in box.items():  # the screened gains, then at most 5 steps
+        assert lo * 0.8 <= rec["gains"][n] <= hi * 1.2 or abs(rec["gains"][n]) < 0.01
+    again = A.certify(A._params(spec.params, rec["gains"]), Setpoints(*pr.setpoint),
+                      z0=rec["z"], opts=spec.opts, drop=False)
+    assert again["status"] == "certified"
+    np.testing.assert_allclose(again["z"], rec["z"], atol=1e-9)
+
+
+def test_the_screen_runs_once_on_each_cell_continuation_left(monkeypatch, tmp_path):
+    # the atlas's screen pass: after the continuation passes, every uncertified cell
+    # is screened once (`screen_cell`, faked here), its record is the cell's, and a
+    # resumed run gives the same file
+    calls = []
+    real_cell = A._cell
+
+    def cell(spec, i, j, starts, log):  # the cell at 4.8 fails by continuation
+        if spec.xd_c_des[i] == 4.8:
+            return {"status": "unstable", "start": starts[0]["from"] if starts else ""}
+        return real_cell(spec, i, j, starts, log)
+
+    def fake_screen(spec, setpoint, log=None):
+        calls.append(tuple(setpoint))
+        return {"status": "no_cycle", "tune_steps": 0, "start": "screen",
+                "screen": {"survivors": 0, "cycles": 0}}
+
+    monkeypatch.setattr(A, "_cell", cell)
+    monkeypatch.setattr(A, "screen_cell", fake_screen)
+    spec = A.AtlasSpec(**{**SPEC, "screen": 16})
+    out = str(tmp_path / "s.nc")
+    ds = A.atlas(spec, out)
+    assert calls == [(4.8, 0.087)]
+    assert ds["status"].values.ravel().tolist() == [A.CODE["no_cycle"], A.CODE["certified"]]
+    assert json.loads(ds.attrs["starts"])["0,0"] == "screen"
+    assert json.loads(ds.attrs["config"])["screen"] == {
+        "samples": 16, "candidates": A.SCREEN_CANDIDATES}
+    # a run interrupted after the screen's record was saved takes it on resuming
+    parts = str(tmp_path / "r.nc.parts")
+    os.makedirs(parts)
+    A._write_json(os.path.join(parts, "meta.json"), spec.config())
+    A._write_json(os.path.join(parts, "cell_0000_0000_001.json"), {
+        "status": "no_cycle", "tune_steps": 0, "start": "screen",
+        "screen": {"survivors": 0, "cycles": 0}, "i": 0, "j": 0, "wave": 1,
+        "tried": ["cell 1,0", "screen"], "pass": 1})
+    resumed = A.atlas(spec, str(tmp_path / "r.nc"))
+    assert calls == [(4.8, 0.087)]  # not screened again
+    for name in ("status", "z", "max_abs_multiplier", "basin_fraction", "max_drop"):
+        np.testing.assert_array_equal(resumed[name].values, ds[name].values)
+    assert resumed.attrs["starts"] == ds.attrs["starts"]

@@ -93,10 +93,29 @@ def test_unusable_cache_dir_is_a_clear_error(capsys, restore_cache):
     assert "cache directory '/proc/nope' cannot be created" in err and "--no-cache" in err
 
 
-def test_an_executable_from_jaxs_cache_is_not_stored(tmp_path, restore_cache):
+_LOAD_RUN = """
+import sys
+import jax.numpy as jnp
+import ultmodel_jax as u
+from ultmodel_jax import compile_cache as cc
+cc.configure(sys.argv[1])
+import jax
+f = jax.jit(lambda p, x: {"y": p.c * jnp.sin(x), "p": p})  # as _program()
+compiled, loaded = cc.compile_program("from-xla", f, (u.Params(c=7.0), jnp.arange(5.0)),
+                                      jax.devices()[0])
+print(loaded, float(compiled(u.Params(c=7.0), jnp.arange(5.0))["y"][1]))
+"""
+
+
+def test_a_program_jaxs_cache_answered_is_compiled_fresh_and_stored(tmp_path,
+                                                                    restore_cache):
     # serialized again, an executable that JAX's persistent cache returned lacks its
     # kernels (it loads in another process, then fails: "Function ... not found"), so
-    # the program cache stores fresh compiles only
+    # the program cache compiles such a program once more with JAX's cache off and
+    # stores that; another process then loads it whole and runs it
+    import subprocess
+    import sys
+
     cc.configure(str(tmp_path), xla=True)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -105,12 +124,17 @@ def test_an_executable_from_jaxs_cache_is_not_stored(tmp_path, restore_cache):
         args = (u.Params(c=7.0), jnp.arange(5.0))
         _program().lower(*args).compile()  # fresh: into JAX's cache
         compiled, loaded = cc.compile_program("from-xla", _program(), args, dev)
-        assert not loaded and cc._tls.xla_hit  # JAX's cache answered
-        assert os.listdir(tmp_path / "programs") == []
+        assert not loaded and cc._tls.xla_hit  # JAX's cache answered ...
+        assert len(os.listdir(tmp_path / "programs")) == 1  # ... and it is stored
         assert float(compiled(*args)["y"][1]) == pytest.approx(7.0 * np.sin(1.0))
+        assert jax.config.jax_enable_compilation_cache  # JAX's cache on again
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", _LOAD_RUN, str(tmp_path)], env=env,
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "True" and float(out[1]) == pytest.approx(7.0 * np.sin(1.0))
 
 
 def test_equinox_checks_are_nan_so_derivative_programs_can_be_cached():

@@ -71,6 +71,8 @@ RADIUS = 0.9
 SPEED_TOL = 0.02
 FRACTION = 0.075
 N_STEPS = 100
+#: screened gain sets tuned in turn per cell by the screen pass (`screen_cell`)
+SCREEN_CANDIDATES = 3
 #: `max_drop`'s bracket width at most (`perturbation.largest_survived`)
 DROP_RESOLUTION = ((MAX_DROP - FRACTION) / DROP_POINTS
                    / (DROP_POINTS + 1) ** (DROP_ROUNDS - 1))
@@ -100,6 +102,9 @@ class AtlasSpec:
     uneven: bool = False
     rough_sigma: float = 0.001
     rough_seeds: int = 50
+    # the global gain screen where continuation failed (`screen_cell`): gain sets
+    # screened per cell, 0: off
+    screen: int = 0
 
     def __post_init__(self):
         from .tuning import check_gain_names
@@ -135,6 +140,9 @@ class AtlasSpec:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if not (isinstance(self.screen, int) and self.screen >= 0):
+            raise ValueError(f"screen must be an int >= 0 (gain sets screened per cell; "
+                             f"0: no screen), got {self.screen!r}")
         if not (isinstance(self.rough_seeds, int) and self.rough_seeds >= 1):
             raise ValueError(f"rough_seeds must be an int >= 1, got {self.rough_seeds!r}")
         if not (math.isfinite(self.rough_sigma) and self.rough_sigma > 0):
@@ -162,7 +170,9 @@ class AtlasSpec:
                 "opts": self.opts.describe(),
                 # only when on: files written without it keep their configuration
                 **({"uneven": {"rough_sigma": self.rough_sigma,
-                               "rough_seeds": self.rough_seeds}} if self.uneven else {})}
+                               "rough_seeds": self.rough_seeds}} if self.uneven else {}),
+                **({"screen": {"samples": self.screen, "candidates": SCREEN_CANDIDATES}}
+                   if self.screen else {})}
 
 
 # ---------------------------------------------------------------- one cell
@@ -404,6 +414,39 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
     return last
 
 
+def screen_cell(spec: AtlasSpec, setpoint, log=None) -> dict:
+    """A cell where continuation failed, from the global gain screen: `spec.screen`
+    gain sets of `screen.DEFAULT_BOX` (for the tuned gains) simulated on the sweep
+    engine, Newton from the survivors, gradient tuning from the best
+    `SCREEN_CANDIDATES` (`screen.screen_and_tune`), then `certify` from scratch with
+    the tuned gains. Returns the cell's record (`start` "screen")."""
+    from .screen import screen_and_tune
+
+    log = (lambda m: None) if log is None else log
+    s = Setpoints(*(float(v) for v in setpoint))
+    try:
+        r, summary = screen_and_tune(spec.params, s, spec.thresholds, gains=spec.gains,
+                                     objective=_objective(spec.posture),
+                                     n_samples=spec.screen, candidates=SCREEN_CANDIDATES,
+                                     target_radius=RADIUS, speed_tol=SPEED_TOL,
+                                     max_iterations=spec.max_tune, opts=spec.opts,
+                                     lanes=spec.basin_lanes)
+    except ValueError as e:  # a screen with no gain to vary, an objective not finite
+        log(f"  screen at ({s.xd_c_des:g}, {s.l0_des:g}): {e}")
+        return {"status": "no_cycle", "tune_steps": 0, "start": "screen"}
+    info = {"survivors": summary["survivors"], "cycles": summary["cycles"]}
+    if r is None:
+        rec = {"status": "no_cycle", "tune_steps": 0}
+    else:
+        gains = {n: float(getattr(r.params, n)) for n in spec.gains}
+        rec = certify(_params(spec.params, gains), s, spec.thresholds,
+                      z0=r.cycle_after.z, opts=spec.opts, posture=spec.posture,
+                      drop=False)
+        rec["tune_steps"] = len(r.history)  # (the candidate kept)
+    rec.update(start="screen", screen=info)
+    return rec
+
+
 # ---------------------------------------------------------------- the grid
 
 
@@ -526,12 +569,19 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
     saved = {(i, j) for i, j, _ in done}
 
     def run(i, j, q, starts, tried):
+        """A cell's record in pass `q`, from `starts` (None: the screen)."""
         key = (i, j, q)
         if key in done:
             return done[key]
-        rec = _cell(spec, i, j, starts, log)
-        rec.update(i=i, j=j, wave=int(dist[i, j]), tried=tried + [s["from"]
-                                                                  for s in starts])
+        if starts is None:
+            rec = screen_cell(spec, (spec.xd_c_des[i], spec.l0_des[j]), log)
+            log(f"cell ({spec.xd_c_des[i]:g}, {spec.l0_des[j]:g}) from the screen: "
+                f"{rec['status']}")
+            new_tried = ["screen"]
+        else:
+            rec = _cell(spec, i, j, starts, log)
+            new_tried = [s["from"] for s in starts]
+        rec.update(i=i, j=j, wave=int(dist[i, j]), tried=tried + new_tried)
         rec["pass"] = q
         if parts is not None:
             _write_json(os.path.join(parts, f"cell_{i:04d}_{j:04d}_{q:03d}.json"), rec)
@@ -562,23 +612,42 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
                 if bar is not None:
                     bar.update(1)
                 tick(0)
-        q = 0
-        while max_passes is None or q < max_passes:
-            q += 1
-            snap = dict(records)
-            new = {}
-            for (i, j), r in sorted(snap.items()):
-                if r["status"] == "certified":
-                    continue
-                cand = [snap[c] for c in _neighbours(i, j) if c in snap
-                        and snap[c]["status"] == "certified"
-                        and f"cell {c[0]},{c[1]}" not in r["tried"]]
-                if cand:
-                    new[(i, j)] = run(i, j, q, _starts_from(spec, cand), r["tried"])
+        def passes(q):
+            """Continuation passes after pass `q`; returns the last pass's number."""
+            n = 0
+            while max_passes is None or n < max_passes:
+                snap = dict(records)
+                new = {}
+                for (i, j), r in sorted(snap.items()):
+                    if r["status"] == "certified":
+                        continue
+                    cand = [snap[c] for c in _neighbours(i, j) if c in snap
+                            and snap[c]["status"] == "certified"
+                            and f"cell {c[0]},{c[1]}" not in r["tried"]]
+                    if cand:
+                        new[(i, j)] = run(i, j, q + 1, _starts_from(spec, cand),
+                                          r["tried"])
+                if not new:
+                    break
+                q, n = q + 1, n + 1
+                records.update(new)
+                tick(q)
+            return q
+
+        q = passes(0)
+        while spec.screen > 0:  # the screen where continuation failed, then passes
+            # from what it certified; each cell is screened once
+            new = {(i, j): run(i, j, q + 1, None, r["tried"])
+                   for (i, j), r in sorted(records.items())
+                   if r["status"] != "certified" and "screen" not in r["tried"]}
             if not new:
                 break
+            q += 1
             records.update(new)
             tick(q)
+            if not any(r["status"] == "certified" for r in new.values()):
+                break
+            q = passes(q)
         if progress:
             n_c = sum(r["status"] == "certified" for r in records.values())
             print(f"atlas: max_drop and basin of the {n_c} certified cells on the sweep "

@@ -711,7 +711,8 @@ def cmd_atlas(args):
                          seeds=tuple(args.seed), posture=band, max_tune=args.max_tune,
                          max_starts=args.max_starts, basin_points=args.basin_points,
                          basin_lanes=args.basin_lanes, uneven=args.uneven,
-                         rough_sigma=args.rough_sigma, rough_seeds=args.rough_seeds)
+                         rough_sigma=args.rough_sigma, rough_seeds=args.rough_seeds,
+                         screen=args.screen)
         t0 = time.perf_counter()
         log = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
         ds = atlas(spec, args.out, progress=not (args.no_progress or args.json), log=log,
@@ -1015,6 +1016,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "0.001; at 0.02 every gait measured so far falls)")
     at.add_argument("--rough-seeds", type=int, default=50,
                     help="with --uneven: rough grounds per cell (default 50)")
+    at.add_argument("--screen", type=int, default=0, metavar="N",
+                    help="where continuation fails, screen N gain sets globally (the "
+                         "screen of `tune`, 12000 there) and tune from the best; then "
+                         "continue from what it certifies (default 0: off)")
     at.add_argument("--basin-lanes", type=int, default=512,
                     help="sweep-engine lanes per device for the basin run (default 512, "
                          "the sweep's; results do not depend on it)")

@@ -129,6 +129,30 @@ def _initialize_kernels():
         pass
 
 
+_FRESH_LOCK = threading.Lock()
+
+
+def _compile_fresh(lowered):
+    """`lowered.compile()` with JAX's persistent cache off (and then on again). The
+    switch is process-wide: a program another thread compiles meanwhile compiles
+    without that cache too (the same program, only not looked up or written there)."""
+    from jax.experimental.compilation_cache import compilation_cache as jcc
+
+    with _FRESH_LOCK:
+        was = jax.config.jax_enable_compilation_cache
+        jax.config.update("jax_enable_compilation_cache", False)
+        jcc.reset_cache()
+        try:
+            # compiler options other than the first compile's: JAX keeps compiled
+            # programs in memory by their lowering and options, and would hand back
+            # the executable its persistent cache gave (the option only names a dump
+            # format; nothing is dumped without a dump folder)
+            return lowered.compile(compiler_options={"xla_dump_hlo_as_text": False})
+        finally:
+            jax.config.update("jax_enable_compilation_cache", was)
+            jcc.reset_cache()
+
+
 def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lock=None):
     """`jitted.lower(*args).compile()` (`args` placed on `device`), through the program
     cache when it is on. Returns `(compiled, loaded)`; `loaded`: it came from disk (no
@@ -139,9 +163,12 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
 
     An executable that JAX's persistent cache returned is not stored: serialized
     again, it lacks the kernels' code (measured with jax 0.10.2 on CPU: such a file
-    loads and then fails with "Function ... not found"), so only fresh compiles are
-    stored, and the sweep command runs with JAX's cache off (`configure(xla=False)`)
-    so that its compiles are fresh."""
+    loads and then fails with "Function ... not found"). Only fresh compiles are
+    stored: where JAX's cache answered, the program is compiled once more with that
+    cache off (`_compile_fresh`), so that a program the XLA cache already holds (from
+    an earlier version of the package, whose programs have other keys here) is still
+    stored once and loaded whole from then on. The sweep command runs with JAX's cache
+    off (`configure(xla=False)`), so its compiles are fresh at once."""
     from jax.experimental import serialize_executable as se
 
     d = current_dir()
@@ -166,7 +193,9 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
             lowered = jitted.lower(*args)
     _tls.xla_hit = False
     compiled = lowered.compile()
-    if path is not None and not _tls.xla_hit:
+    if path is not None and _tls.xla_hit:
+        compiled = _compile_fresh(lowered)
+    if path is not None:
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
             # treedefs of equinox modules do not pickle; example trees do
