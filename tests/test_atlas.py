@@ -188,6 +188,20 @@ def test_largest_survived_brackets_a_threshold():
     assert out[3]["base_falls"]
     # round 0 for all four, then only the one open bracket
     assert calls == [4 * 6, 5, 5]
+    # the counts: ints >= 1 (numpy ints too), named in the error; nothing runs
+    assert largest_survived([0.0], [0.2], run, n_steps=np.int64(100), points=2,
+                            rounds=1)[0]["value"] == 0.1  # tried 0, 0.1, 0.2
+    from ultmodel_jax.uneven import max_steps
+
+    for kw, name in ((dict(points=0), "points"), (dict(rounds=1.5), "rounds"),
+                     (dict(n_steps=True), "n_steps")):
+        n = len(calls)
+        with pytest.raises(ValueError, match=f"^{name} must be an int >= 1"):
+            largest_survived([0.0], [0.3], run, **{**dict(n_steps=100, points=5,
+                                                           rounds=2), **kw})
+        with pytest.raises(ValueError, match=f"^max_step: {name} must be an int >= 1"):
+            max_steps([], **kw)
+        assert len(calls) == n
 
 
 def test_max_drop_is_the_batched_bisection_of_simulate_runs(small):

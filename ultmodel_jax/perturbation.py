@@ -167,6 +167,16 @@ def run_apexes(rows, thresholds: Thresholds, *, n_steps: int, lanes: int, opts=N
     return res["steps"], res["result"]
 
 
+def check_counts(prefix: str = "", **counts):
+    """`ValueError` (named, after `prefix`) unless every count is an int >= 1 (numpy
+    ints too)."""
+    import numpy as np
+
+    for name, v in counts.items():
+        if isinstance(v, bool) or not (isinstance(v, (int, np.integer)) and v >= 1):
+            raise ValueError(f"{prefix}{name} must be an int >= 1, got {v!r}")
+
+
 def largest_survived(lo, hi, run, *, n_steps: int, points: int, rounds: int) -> list:
     """Batched bisection for many items at once: for item `g`, the largest value `v` in
     `[lo[g], hi[g]]` such that `v` and every smaller value tried survived `n_steps`
@@ -180,9 +190,7 @@ def largest_survived(lo, hi, run, *, n_steps: int, points: int, rounds: int) -> 
     `(hi - lo) / points / (points + 1)**(rounds - 1)`."""
     import numpy as np
 
-    for name, v in (("points", points), ("rounds", rounds), ("n_steps", n_steps)):
-        if not (isinstance(v, (int, np.integer)) and v >= 1):
-            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+    check_counts(points=points, rounds=rounds, n_steps=n_steps)
     st = [{"lo": float(a), "hi": float(b), "tested": {}, "first": None,
            "at_limit": False, "base_falls": False, "open": True}
           for a, b in zip(lo, hi, strict=True)]

@@ -109,14 +109,13 @@ def max_steps(gaits, thresholds: Thresholds | None = None, *, up: bool = False,
     """`max_step` for each gait `(z, params, setpoints)` of `gaits`, every round of
     the bisection for all gaits in one run of the engine (the same answers as one
     gait at a time: the engine's results do not depend on the schedule)."""
-    from .perturbation import largest_survived
+    from .perturbation import check_counts, largest_survived
 
     thresholds = Thresholds() if thresholds is None else thresholds
     if not max_height > 0:
         raise ValueError(f"max_step: max_height must be > 0, got {max_height!r}")
-    for name, v in (("points", points), ("rounds", rounds), ("n_steps", n_steps)):
-        if not (isinstance(v, int) and v >= 1):
-            raise ValueError(f"max_step: {name} must be an int >= 1, got {v!r}")
+    # (before the edge positions' simulations; largest_survived checks them too)
+    check_counts("max_step: ", points=points, rounds=rounds, n_steps=n_steps)
     gaits = list(gaits)
     sign = 1.0 if up else -1.0
     x_e = [edge_position(z, p, s, thresholds, opts) for z, p, s in gaits]
