@@ -153,13 +153,15 @@ def _compile_fresh(lowered):
             jcc.reset_cache()
 
 
-def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lock=None):
+def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lock=None,
+                    disk: bool = True):
     """`jitted.lower(*args).compile()` (`args` placed on `device`), through the program
     cache when it is on. Returns `(compiled, loaded)`; `loaded`: it came from disk (no
     tracing, no compiling). A cache entry that does not load is compiled anew.
     `lower_lock`: a lock held while tracing and lowering, so that threads compiling one
     function for several devices trace it once (jit's trace cache serves the others)
-    and compile in parallel.
+    and compile in parallel. `disk=False`: this process only (for a program whose
+    static options have no stable text to key it by).
 
     An executable that JAX's persistent cache returned is not stored: serialized
     again, it lacks the kernels' code (measured with jax 0.10.2 on CPU: such a file
@@ -171,7 +173,7 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     off (`configure(xla=False)`), so its compiles are fresh at once."""
     from jax.experimental import serialize_executable as se
 
-    d = current_dir()
+    d = current_dir() if disk else None
     path = None
     if d is not None:
         path = os.path.join(d, "programs", _key(name, args, device, extra) + ".pkl")

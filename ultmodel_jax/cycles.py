@@ -147,12 +147,9 @@ def _program(name, static, fn, args):
            tuple((leaf.shape, str(leaf.dtype), leaf.weak_type) for leaf in leaves))
     compiled = _COMPILED.get(sig)
     if compiled is None:  # (two threads may both compile it: the first one is kept)
-        extra = repr(static)
-        if " at 0x" in extra:  # a static part without a stable text: no disk cache
-            compiled, loaded = jitted.lower(*args).compile(), False
-        else:
-            compiled, loaded = compile_cache.compile_program(f"cycles.{name}", jitted,
-                                                             args, device, extra)
+        extra = repr(static)  # (a static part without a stable text: no disk cache)
+        compiled, loaded = compile_cache.compile_program(
+            f"cycles.{name}", jitted, args, device, extra, disk=" at 0x" not in extra)
         with _LOCK:
             LOADS[name] += loaded
             compiled = _COMPILED.setdefault(sig, compiled)
