@@ -126,6 +126,26 @@ def test_a_cell_alone_equals_the_cell_in_the_atlas(small):
     assert float(a["basin_fraction"]) == float(b["basin_fraction"])
 
 
+def test_worker_processes_write_the_same_file_as_one_process(tmp_path, monkeypatch):
+    # 2 x 2 cells, all reached by Newton alone: wave 1 holds two cells, which the
+    # two workers solve at once; waves 0 and 2 (one cell each) run in this process
+    spec = A.AtlasSpec(**{**SPEC, "l0_des": (0.087, 0.1)})
+    one, two = str(tmp_path / "one.nc"), str(tmp_path / "two.nc")
+    A.atlas(spec, one)
+    here, lines = [], []
+    cell = A._cell  # (a worker's `_cell` is its own module's, not this patch)
+    monkeypatch.setattr(A, "_cell", lambda *a: here.append(a[1:3]) or cell(*a))
+    ds = A.atlas(spec, two, workers=2, log=lines.append)
+    assert ds["certified"].values.all()
+    assert sorted(here) == [(0, 1), (1, 0)]  # the seed's cell, then wave 2's
+    with open(one, "rb") as f, open(two, "rb") as g:
+        assert f.read() == g.read()
+    # the workers' lines come back to the log: every cell's verdict
+    assert sum(m.startswith("cell (") for m in lines) == 4
+    with pytest.raises(ValueError, match="workers must be an int >= 1, got 0"):
+        A.atlas(spec, workers=0)
+
+
 def test_basin_fraction_is_the_sweep_over_its_box_and_each_start_is_simulate():
     from ultmodel_jax.params import Params
     from ultmodel_jax.perturbation import (
@@ -293,6 +313,9 @@ def test_cli_atlas_json_and_errors(small, tmp_path, capsys):
     code, _, err = run_cli(["atlas", "--xd-des", "6:7:2", "--l0-des", "0.087",
                             "--out", str(tmp_path / "n.nc")], capsys)
     assert code == 2 and "no seed" in err
+    code, _, err = run_cli(["atlas", "--xd-des", "4.8,5.0", "--l0-des", "0.087",
+                            "--workers", "0", "--out", str(tmp_path / "w.nc")], capsys)
+    assert code == 2 and "--workers must be >= 1, got 0" in err
     bad = tmp_path / "bad.nc"
     bad.write_text("not netcdf")
     with pytest.raises(ValueError, match="not a netCDF atlas"):

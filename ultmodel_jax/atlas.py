@@ -516,14 +516,20 @@ def _starts_from(spec, cells) -> list:
 
 
 def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
-          log=None, force: bool = False, max_passes: int | None = None):
+          log=None, force: bool = False, max_passes: int | None = None,
+          workers: int = 1):
     """Run the atlas (module docstring); returns its `xarray.Dataset`, written to
     `out` when given. `log(message)` gets a line per cell attempt.
 
     Pass 0 solves the cells wave by wave. Each later pass retries, from the records as
     they stood at the end of the pass before, every uncertified cell next to a
     certified one it has not started from yet; the passes end when none is left (or
-    after `max_passes`)."""
+    after `max_passes`). `workers > 1`: the cells of a wave (of a pass, of the screen)
+    run in that many worker processes at once (`_worker_pool`); the file is the same
+    (a cell depends only on its starts), the log lines of a cell come when it ends."""
+    if isinstance(workers, bool) or not (isinstance(workers, (int, np.integer))
+                                         and workers >= 1):
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
     log = (lambda m: None) if log is None else log
     seeds = seed_cells(spec)
     if not seeds:
@@ -567,20 +573,12 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
         bar = tqdm(total=n_total, desc="atlas", unit="cell", file=sys.stderr)
     records: dict = {}
     saved = {(i, j) for i, j, _ in done}
+    pool = [None]  # the worker processes, when `workers > 1`
 
-    def run(i, j, q, starts, tried):
-        """A cell's record in pass `q`, from `starts` (None: the screen)."""
-        key = (i, j, q)
-        if key in done:
-            return done[key]
-        if starts is None:
-            rec = screen_cell(spec, (spec.xd_c_des[i], spec.l0_des[j]), log)
-            log(f"cell ({spec.xd_c_des[i]:g}, {spec.l0_des[j]:g}) from the screen: "
-                f"{rec['status']}")
-            new_tried = ["screen"]
-        else:
-            rec = _cell(spec, i, j, starts, log)
-            new_tried = [s["from"] for s in starts]
+    def finish(task, rec, new_tried, lines):
+        i, j, q, _, tried = task
+        for m in lines:
+            log(m)
         rec.update(i=i, j=j, wave=int(dist[i, j]), tried=tried + new_tried)
         rec["pass"] = q
         if parts is not None:
@@ -588,13 +586,69 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
             saved.add((i, j))
         return rec
 
+    def run_all(tasks, each=None):
+        """`{(i, j): record}` of the tasks `(i, j, pass, starts (None: the screen),
+        tried)`, each saved as it finishes; in parallel on the workers when there are
+        several (a cell depends only on its task). `each()` after every cell."""
+        out = {}
+        todo = []
+        for task in tasks:
+            if task[:3] in done:
+                out[task[:2]] = done[task[:3]]
+                if each is not None:
+                    each()
+            else:
+                todo.append(task)
+        if pool[0] is not None and len(todo) > 1:
+            from concurrent.futures import as_completed
+            from concurrent.futures.process import BrokenProcessPool
+
+            futures = {pool[0].submit(_job, spec, *task[:2], task[3]): task
+                       for task in todo}
+            try:
+                for f in as_completed(futures):
+                    task = futures[f]
+                    try:
+                        res = f.result()
+                    except BrokenProcessPool:
+                        raise
+                    except Exception as e:  # noqa: BLE001  (one cell never takes the
+                        # atlas down; e.g. a record that does not pickle)
+                        msg = f"{type(e).__name__}: {e}"
+                        res = ({"status": "error", "message": msg, "start": ""}, [],
+                               [f"cell ({spec.xd_c_des[task[0]]:g}, "
+                                f"{spec.l0_des[task[1]]:g}): error {msg}"])
+                    out[task[:2]] = finish(task, *res)
+                    if each is not None:
+                        each()
+            except BrokenProcessPool as e:  # a worker died: the rest runs here
+                log(f"atlas: a worker process died ({e}); the remaining cells run in "
+                    f"this process")
+                pool[0].shutdown(wait=False, cancel_futures=True)
+                pool[0] = None
+            todo = [t for t in todo if t[:2] not in out]
+        for task in todo:
+            out[task[:2]] = finish(task, *_job(spec, *task[:2], task[3], log))
+            if each is not None:
+                each()
+        return out
+
     def tick(q):
         if bar is not None:
             bar.set_postfix({"pass": q, "certified": sum(
                 r["status"] == "certified" for r in records.values())})
 
     try:
+        if workers > 1:
+            pool[0] = _worker_pool(workers)
+
+        def bar_step():
+            if bar is not None:
+                bar.update(1)
+            tick(0)
+
         for k in range(int(dist.max()) + 1):  # pass 0: the waves
+            tasks = []
             for i, j in zip(*np.nonzero(dist == k), strict=True):
                 i, j = int(i), int(j)
                 if k == 0:
@@ -608,16 +662,15 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
                         records[c] for c in _neighbours(i, j)
                         if c in records and dist[c] == k - 1
                         and records[c]["status"] == "certified"])
-                records[(i, j)] = run(i, j, 0, starts, [])
-                if bar is not None:
-                    bar.update(1)
-                tick(0)
+                tasks.append((i, j, 0, starts, []))
+            records.update(run_all(tasks, bar_step))
+
         def passes(q):
             """Continuation passes after pass `q`; returns the last pass's number."""
             n = 0
             while max_passes is None or n < max_passes:
                 snap = dict(records)
-                new = {}
+                tasks = []
                 for (i, j), r in sorted(snap.items()):
                     if r["status"] == "certified":
                         continue
@@ -625,8 +678,8 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
                             and snap[c]["status"] == "certified"
                             and f"cell {c[0]},{c[1]}" not in r["tried"]]
                     if cand:
-                        new[(i, j)] = run(i, j, q + 1, _starts_from(spec, cand),
-                                          r["tried"])
+                        tasks.append((i, j, q + 1, _starts_from(spec, cand), r["tried"]))
+                new = run_all(tasks)
                 if not new:
                     break
                 q, n = q + 1, n + 1
@@ -637,9 +690,9 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
         q = passes(0)
         while spec.screen > 0:  # the screen where continuation failed, then passes
             # from what it certified; each cell is screened once
-            new = {(i, j): run(i, j, q + 1, None, r["tried"])
-                   for (i, j), r in sorted(records.items())
-                   if r["status"] != "certified" and "screen" not in r["tried"]}
+            new = run_all([(i, j, q + 1, None, r["tried"])
+                           for (i, j), r in sorted(records.items())
+                           if r["status"] != "certified" and "screen" not in r["tried"]])
             if not new:
                 break
             q += 1
@@ -662,6 +715,8 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
     except KeyboardInterrupt:
         raise AtlasInterrupted(len(saved), n_total, parts) from None
     finally:
+        if pool[0] is not None:
+            pool[0].shutdown(wait=False, cancel_futures=True)
         if bar is not None:
             bar.close()
     ds = to_dataset(spec, records)
@@ -671,6 +726,53 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
         write_dataset(ds, out)
         shutil.rmtree(parts, ignore_errors=True)
     return ds
+
+
+def _job(spec, i, j, starts, log=None):
+    """One cell's solve (`starts` None: the screen): `(record, tried, log lines)`; the
+    lines are returned (a worker process's `log` is the caller's list), or passed to
+    `log` as they come when given."""
+    lines = []
+    say = lines.append if log is None else log
+    if starts is None:
+        try:
+            rec = screen_cell(spec, (spec.xd_c_des[i], spec.l0_des[j]), say)
+        except Exception as e:  # noqa: BLE001  (one cell never takes the atlas down)
+            rec = {"status": "error", "message": f"{type(e).__name__}: {e}",
+                   "tune_steps": 0, "start": "screen"}
+        say(f"cell ({spec.xd_c_des[i]:g}, {spec.l0_des[j]:g}) from the screen: "
+            f"{rec['status']}")
+        return rec, ["screen"], lines
+    return _cell(spec, i, j, starts, say), [s["from"] for s in starts], lines
+
+
+def _worker_init(cache_dir, xla_dir):
+    """A worker process: the parent's caches (the environment, equinox's error mode
+    and `XLA_FLAGS` included, it inherits)."""
+    import jax
+
+    from . import compile_cache
+
+    compile_cache.configure(cache_dir, xla=xla_dir is not None)
+    if xla_dir is not None:
+        jax.config.update("jax_compilation_cache_dir", xla_dir)
+
+
+def _worker_pool(n: int):
+    """`n` worker processes (spawned: a forked JAX process is not safe) that share
+    this process's caches (`compile_cache`) and device setup (`XLA_FLAGS`, inherited):
+    they load the programs this process or an earlier run stored, or compile and store
+    them."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import jax
+
+    from . import compile_cache
+
+    return ProcessPoolExecutor(
+        n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+        initargs=(compile_cache.current_dir(), jax.config.jax_compilation_cache_dir))
 
 
 def _cell(spec, i, j, starts, log) -> dict:

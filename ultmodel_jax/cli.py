@@ -689,6 +689,23 @@ def cmd_uneven(args):
     return 0
 
 
+def _atlas_workers(n):
+    """`--workers`: as given (an int >= 1), or by default one per CPU core this process
+    may use, at most 8, on a CPU backend (1 on an accelerator, whose memory one process
+    holds)."""
+    if n is not None:
+        if n < 1:
+            raise CLIError(f"--workers must be >= 1, got {n}")
+        return n
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+    return max(1, min(8, cores))
+
+
 def cmd_atlas(args):
     from .atlas import STATUS, AtlasSpec, atlas
     from .posture import PostureBand
@@ -716,7 +733,7 @@ def cmd_atlas(args):
         t0 = time.perf_counter()
         log = None if args.json else (lambda m: print(m, file=sys.stderr, flush=True))
         ds = atlas(spec, args.out, progress=not (args.no_progress or args.json), log=log,
-                   force=args.force)
+                   force=args.force, workers=_atlas_workers(args.workers))
     except ValueError as e:
         raise CLIError(str(e)) from None
     seconds = time.perf_counter() - t0
@@ -1023,6 +1040,10 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--basin-lanes", type=int, default=512,
                     help="sweep-engine lanes per device for the basin run (default 512, "
                          "the sweep's; results do not depend on it)")
+    at.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="worker processes that solve a wave's cells at once (default: "
+                         "one per CPU core, at most 8; 1 on a GPU); the file does not "
+                         "depend on it")
     at.add_argument("--out", default="atlas.nc",
                     help="output netCDF (default atlas.nc); progress in OUT.parts, the "
                          "same command resumes")
