@@ -1,7 +1,7 @@
 """What ends the certified region of an atlas: each boundary cell's family, followed.
 
     python sweeps/atlas_boundary.py docs/atlas/atlas_11x11.nc --steps 10 \
-        --out docs/atlas/boundary.json
+        --out docs/atlas/boundary.json [--workers 2]
 
 For every uncertified cell next to a certified one (4-neighbours; `no_start` cells
 included), the certified neighbour with the smallest max |lambda| is taken, and its
@@ -101,6 +101,8 @@ def main(argv=None):
     ap.add_argument("file")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--workers", type=int, default=1,
+                    help="processes that follow the cells' families at once")
     args = ap.parse_args(argv)
     use_all_cpu_cores()
     from ultmodel_jax import compile_cache
@@ -118,7 +120,7 @@ def main(argv=None):
     xd, l0 = ds["xd_c_des"].values, ds["l0_des"].values
     rho = ds["max_abs_multiplier"].values
     t0 = time.perf_counter()
-    cells = []
+    jobs = []
     for i in range(cert.shape[0]):
         for j in range(cert.shape[1]):
             if cert[i, j]:
@@ -129,14 +131,26 @@ def main(argv=None):
                 continue
             a, b = min(nb, key=lambda c: rho[c])
             z, p, _ = cell_gait(ds, a, b)
-            end, rows = follow(z, p, (xd[a], l0[b]), (xd[i], l0[j]), th,
-                               args.steps, opts)
-            rec = {"cell": [float(xd[i]), float(l0[j])],
-                   "atlas_status": STATUS[int(status[i, j])],
-                   "from": [float(xd[a]), float(l0[b])], "ends": end, "path": rows}
-            cells.append(rec)
-            print(f"({xd[i]:.2f}, {l0[j]:.3f}) {rec['atlas_status']:11s} from "
-                  f"({xd[a]:.2f}, {l0[b]:.3f}): {end}", flush=True)
+            jobs.append(((i, j, a, b), (z, p, (xd[a], l0[b]), (xd[i], l0[j]), th,
+                                        args.steps, opts)))
+    if args.workers > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(args.workers,
+                                   mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=compile_cache.configure)
+        results = pool.map(follow, *zip(*(job for _, job in jobs), strict=True))
+    else:
+        results = (follow(*job) for _, job in jobs)
+    cells = []
+    for ((i, j, a, b), _), (end, rows) in zip(jobs, results, strict=True):
+        rec = {"cell": [float(xd[i]), float(l0[j])],
+               "atlas_status": STATUS[int(status[i, j])],
+               "from": [float(xd[a]), float(l0[b])], "ends": end, "path": rows}
+        cells.append(rec)
+        print(f"({xd[i]:.2f}, {l0[j]:.3f}) {rec['atlas_status']:11s} from "
+              f"({xd[a]:.2f}, {l0[b]:.3f}): {end}", flush=True)
     counts = {}
     for c in cells:
         key = c["ends"].split(":")[0]

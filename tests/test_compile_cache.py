@@ -168,8 +168,12 @@ import ultmodel_jax as u
 from ultmodel_jax import compile_cache, cycles
 from ultmodel_jax.starts import STABLE_GUESS, STABLE_PARAMS, STABLE_SETPOINT
 compile_cache.configure(sys.argv[1])
+opts = u.SolverOptions()
+if sys.argv[2] == "pickled":  # as an atlas worker gets them
+    import pickle
+    opts = pickle.loads(pickle.dumps(opts))
 c = u.find_limit_cycle(u.Params(**STABLE_PARAMS), u.Setpoints(*STABLE_SETPOINT),
-                       z0=STABLE_GUESS, posture=False)
+                       z0=STABLE_GUESS, posture=False, opts=opts)
 print(json.dumps({"z": c.z.tolist(), "rho": c.spectral_radius,
                   "traces": cycles.TRACES["newton"], "loads": cycles.LOADS["newton"]}))
 """
@@ -179,16 +183,31 @@ def test_newton_program_loads_in_a_fresh_process_without_tracing(tmp_path):
     # the library's Newton program (`cycles._program`) goes through the program cache:
     # a second process loads it whole (no tracing: the warm `ultmodel fixed-point`)
     # and gets the same cycle. A loaded program that calls LAPACK (Newton's LU solve,
-    # the multipliers) crashed the process before its kernels were initialised.
+    # the multipliers) crashed the process before its kernels were initialised. The
+    # second process's options came through pickle, as an atlas worker's do: their
+    # repr differs (equinox hides fields holding the default object), their key must
+    # not (it did: every worker compiled its own programs).
     import json
     import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     run = [json.loads(subprocess.run(
-        [sys.executable, "-c", _NEWTON_RUN, str(tmp_path)], env=env, capture_output=True,
-        text=True, check=True).stdout.splitlines()[-1]) for _ in range(2)]
+        [sys.executable, "-c", _NEWTON_RUN, str(tmp_path), how], env=env,
+        capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+        for how in ("plain", "pickled")]
     assert (run[0]["traces"], run[0]["loads"]) == (1, 0)
     assert (run[1]["traces"], run[1]["loads"]) == (0, 1)
     assert run[1]["z"] == run[0]["z"] and run[1]["rho"] == run[0]["rho"] < 1.0
     assert len(os.listdir(tmp_path / "programs")) == 1
+
+
+def test_static_options_have_one_text_in_every_process():
+    import pickle
+
+    a = ("apex", u.SolverOptions(), 1e-11, 30)
+    b = pickle.loads(pickle.dumps(a))
+    assert repr(a) != repr(b)  # the trap: repr hides fields that hold a default object
+    assert cc.stable_text(a) == cc.stable_text(b)
+    assert cc.stable_text(a) != cc.stable_text(("apex", u.SolverOptions(rtol=1e-8),
+                                                1e-11, 30))

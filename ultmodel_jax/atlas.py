@@ -713,10 +713,13 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
                       "engine ...", file=sys.stderr, flush=True)
             records = fill_uneven(spec, records, log)
     except KeyboardInterrupt:
+        if pool[0] is not None:
+            _stop_pool(pool[0])
+            pool[0] = None
         raise AtlasInterrupted(len(saved), n_total, parts) from None
     finally:
-        if pool[0] is not None:
-            pool[0].shutdown(wait=False, cancel_futures=True)
+        if pool[0] is not None:  # (idle by now: every cell submitted has ended)
+            pool[0].shutdown(cancel_futures=True)
         if bar is not None:
             bar.close()
     ds = to_dataset(spec, records)
@@ -748,10 +751,15 @@ def _job(spec, i, j, starts, log=None):
 
 def _worker_init(cache_dir, xla_dir):
     """A worker process: the parent's caches (the environment, equinox's error mode
-    and `XLA_FLAGS` included, it inherits)."""
+    and `XLA_FLAGS` included, it inherits). Ctrl-C is the parent's to handle (it saves
+    what finished and stops the workers)."""
+    import signal
+
     import jax
 
     from . import compile_cache
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     compile_cache.configure(cache_dir, xla=xla_dir is not None)
     if xla_dir is not None:
@@ -773,6 +781,16 @@ def _worker_pool(n: int):
     return ProcessPoolExecutor(
         n, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
         initargs=(compile_cache.current_dir(), jax.config.jax_compilation_cache_dir))
+
+
+def _stop_pool(pool):
+    """Stop the workers now (an interrupted atlas: the cells they were solving are
+    lost, the ones they finished are saved)."""
+    # (Python 3.11 has no public way: `terminate_workers` came in 3.14)
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        p.terminate()
 
 
 def _cell(spec, i, j, starts, log) -> dict:

@@ -115,6 +115,16 @@ def _key(name: str, args, device, extra) -> str:
                           ).hexdigest()
 
 
+def stable_text(obj) -> str:
+    """A text of static options (a key's `extra`) that is the same in every process:
+    every field shown. (`repr` of an equinox module hides the fields that hold their
+    default object, so the same options unpickled in another process, an atlas
+    worker's, printed differently and their programs were never found there.)"""
+    import wadler_lindig
+
+    return wadler_lindig.pformat(obj, hide_defaults=False, width=10**9)
+
+
 def _initialize_kernels():
     """Make the LAPACK kernels that a program may call (linear solves, eigenvalues)
     ready, as lowering a program that uses them does: a loaded program that calls one

@@ -147,9 +147,11 @@ def _program(name, static, fn, args):
            tuple((leaf.shape, str(leaf.dtype), leaf.weak_type) for leaf in leaves))
     compiled = _COMPILED.get(sig)
     if compiled is None:  # (two threads may both compile it: the first one is kept)
-        extra = repr(static)  # (a static part without a stable text: no disk cache)
+        # (a static part without a stable text, an object shown by its address: no
+        # disk cache)
         compiled, loaded = compile_cache.compile_program(
-            f"cycles.{name}", jitted, args, device, extra, disk=" at 0x" not in extra)
+            f"cycles.{name}", jitted, args, device, compile_cache.stable_text(static),
+            disk=" at 0x" not in repr(static))
         with _LOCK:
             LOADS[name] += loaded
             compiled = _COMPILED.setdefault(sig, compiled)
