@@ -133,13 +133,11 @@ def main(argv=None):
             z, p, _ = cell_gait(ds, a, b)
             jobs.append(((i, j, a, b), (z, p, (xd[a], l0[b]), (xd[i], l0[j]), th,
                                         args.steps, opts)))
-    if args.workers > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    pool = None
+    if args.workers > 1:  # the atlas's workers: spawned, on this process's caches
+        from ultmodel_jax.atlas import _worker_pool
 
-        pool = ProcessPoolExecutor(args.workers,
-                                   mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=compile_cache.configure)
+        pool = _worker_pool(args.workers)
         results = pool.map(follow, *zip(*(job for _, job in jobs), strict=True))
     else:
         results = (follow(*job) for _, job in jobs)
@@ -151,6 +149,8 @@ def main(argv=None):
         cells.append(rec)
         print(f"({xd[i]:.2f}, {l0[j]:.3f}) {rec['atlas_status']:11s} from "
               f"({xd[a]:.2f}, {l0[b]:.3f}): {end}", flush=True)
+    if pool is not None:
+        pool.shutdown()
     counts = {}
     for c in cells:
         key = c["ends"].split(":")[0]
