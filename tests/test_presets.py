@@ -30,12 +30,22 @@ def test_unknown_preset_names_the_known_ones():
 def test_preset_gains_are_the_recorded_ones(name):
     pr = get(name)
     path = os.path.join(HERE, "..", pr.source.split("; ")[-1])
-    with open(path) as f:
-        d = json.load(f)
-    rec = d["bound"]["final"] if "bound" in d else d
-    gains = rec.get("gains", rec.get("gains_after"))
+    if path.endswith(".nc"):  # a cell of an atlas file (the atlas's screen)
+        import xarray as xr
+
+        with xr.open_dataset(path) as ds:
+            cell = ds.sel(xd_c_des=pr.setpoint[0], l0_des=pr.setpoint[1])
+            assert bool(cell.certified)
+            gains = {k: float(cell[f"gain_{k}"]) for k in ds.attrs["tuned_gains"].split()}
+            z = [float(v) for v in cell.z.values]
+    else:
+        with open(path) as f:
+            d = json.load(f)
+        rec = d["bound"]["final"] if "bound" in d else d
+        gains = rec.get("gains", rec.get("gains_after"))
+        z = list(rec.get("z", rec.get("z_after")))
     assert gains == pr.gains
-    assert list(rec.get("z", rec.get("z_after"))) == list(pr.z)
+    assert z == list(pr.z)
     p = Params.preset(name)
     for k, v in pr.gains.items():
         assert float(getattr(p, k)) == v
