@@ -128,7 +128,7 @@ def test_a_cell_alone_equals_the_cell_in_the_atlas(small):
 
 def test_worker_processes_write_the_same_file_as_one_process(tmp_path, monkeypatch):
     # 2 x 2 cells, all reached by Newton alone: wave 1 holds two cells, which the
-    # two workers solve at once; waves 0 and 2 (one cell each) run in this process
+    # two workers solve at once; with workers every cell runs on them, none here
     spec = A.AtlasSpec(**{**SPEC, "l0_des": (0.087, 0.1)})
     one, two = str(tmp_path / "one.nc"), str(tmp_path / "two.nc")
     A.atlas(spec, one)
@@ -137,7 +137,7 @@ def test_worker_processes_write_the_same_file_as_one_process(tmp_path, monkeypat
     monkeypatch.setattr(A, "_cell", lambda *a: here.append(a[1:3]) or cell(*a))
     ds = A.atlas(spec, two, workers=2, log=lines.append)
     assert ds["certified"].values.all()
-    assert sorted(here) == [(0, 1), (1, 0)]  # the seed's cell, then wave 2's
+    assert here == []  # (so the workers did solve them)
     with open(one, "rb") as f, open(two, "rb") as g:
         assert f.read() == g.read()
     # the workers' lines come back to the log: every cell's verdict
@@ -560,3 +560,103 @@ def test_the_screen_runs_once_on_each_cell_continuation_left(monkeypatch, tmp_pa
     for name in ("status", "z", "max_abs_multiplier", "basin_fraction", "max_drop"):
         np.testing.assert_array_equal(resumed[name].values, ds[name].values)
     assert resumed.attrs["starts"] == ds.attrs["starts"]
+
+
+def _fake_job(spec, i, j, starts, log=None):
+    """A stand-in for a cell's solve, deterministic in the cell and its starts: from a
+    start the cell is certified or not by a hash, so the region grows in several
+    passes and some cells need their second or third neighbour."""
+    import zlib
+
+    if starts is None:
+        return {"status": "no_cycle", "start": "screen"}, ["screen"], []
+    for s in starts:
+        h = zlib.crc32(f"{i},{j},{s['from']}".encode())
+        if h % 5 < 2:  # this start works: a certified cell carrying gains and cycle
+            return ({"status": "certified", "gains": {"c": float(h % 97)},
+                     "z": [float(i), float(j)], "max_abs_multiplier": (h % 89) / 100,
+                     "start": s["from"]}, [s["from"] for s in starts], [])
+    return ({"status": "falls" if starts else "no_start", "start": ""},
+            [s["from"] for s in starts], [])
+
+
+def _barrier_waves(spec):
+    """Pass 0 as it ran before the scheduler: wave after wave, each from the records
+    of the whole wave before (the reference)."""
+    seeds = A.seed_cells(spec)
+    dist = A.waves(spec.shape, seeds)
+    records = {}
+    for k in range(int(dist.max()) + 1):
+        new = {}
+        for i, j in zip(*np.nonzero(dist == k), strict=True):
+            i, j = int(i), int(j)
+            if k == 0:
+                starts = [{"gains": get(n).gains, "z": get(n).z,
+                           "setpoint": get(n).setpoint, "from": n} for n in seeds[(i, j)]]
+            else:
+                starts = A._starts_from(spec, [
+                    records[c] for c in A._neighbours(i, j) if c in records
+                    and dist[c] == k - 1 and records[c]["status"] == "certified"])
+            rec, tried, _ = _fake_job(spec, i, j, starts)
+            rec.update(i=i, j=j, tried=tried)
+            rec["pass"] = 0
+            new[(i, j)] = rec
+        records.update(new)
+    return records
+
+
+def _barrier_passes(spec, records, q0, max_passes=None):
+    """The passes as they ran before the scheduler: one whole pass after another, each
+    from a snapshot of the records at the end of the pass before (the reference)."""
+    q, n = q0, 0
+    while max_passes is None or n < max_passes:
+        snap = dict(records)
+        new = {}
+        for (i, j), r in sorted(snap.items()):
+            if r["status"] == "certified":
+                continue
+            cand = [snap[c] for c in A._neighbours(i, j) if c in snap
+                    and snap[c]["status"] == "certified"
+                    and f"cell {c[0]},{c[1]}" not in r["tried"]]
+            if cand:
+                starts = A._starts_from(spec, cand)
+                rec, tried, _ = _fake_job(spec, i, j, starts)
+                rec.update(i=i, j=j, tried=r["tried"] + tried)
+                rec["pass"] = q + 1
+                new[(i, j)] = rec
+        if not new:
+            break
+        q, n = q + 1, n + 1
+        records.update(new)
+    return records
+
+
+@pytest.mark.parametrize("max_passes", [None, 2])
+def test_waves_and_passes_start_cells_early_and_give_the_barrier_records(monkeypatch,
+                                                                        max_passes):
+    """The waves and continuation passes start a cell's task as soon as its neighbours
+    have ended the wave or pass before; the records (statuses, starts tried, pass
+    numbers) equal those of whole waves and passes run one after another."""
+    monkeypatch.setattr(A, "_job", _fake_job)
+    monkeypatch.setattr(A, "fill_drop", lambda spec, records, log=None: records)
+    monkeypatch.setattr(A, "fill_basin", lambda spec, records, log=None: records)
+    monkeypatch.setattr(A, "to_dataset", lambda spec, records: records)
+    spec = A.AtlasSpec(xd_c_des=tuple(np.linspace(4.0, 5.4, 8)),
+                       l0_des=tuple(np.linspace(0.06, 0.11, 6)))
+    got = A.atlas(spec, max_passes=max_passes)
+    # the reference: the barrier waves, then the barrier passes
+    base = _barrier_waves(spec)
+    alone = A.atlas(spec, max_passes=0)
+    assert alone.keys() == base.keys()
+    for c in base:
+        for k in ("status", "tried", "pass", "start"):
+            assert alone[c][k] == base[c][k], (c, k)
+    ref = _barrier_passes(spec, {c: dict(r) for c, r in base.items()}, 0, max_passes)
+    assert got.keys() == ref.keys()
+    for c in ref:
+        for k in ("status", "tried", "pass", "start"):
+            assert got[c][k] == ref[c][k], (c, k)
+    passes = [r["pass"] for r in got.values()]
+    assert max(passes) >= (2 if max_passes else 3)  # several passes were needed
+    assert sum(r["status"] == "certified" for r in got.values()) > sum(
+        r["status"] == "certified" for r in base.values())

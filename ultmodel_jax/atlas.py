@@ -10,8 +10,10 @@ set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
    cells of wave `k - 1` next to it (their gains and cycles; the one with the smallest
    max |lambda| first, at most `max_starts` of them). Then passes: each retries every
    uncertified cell next to a certified cell it has not started from, from the records
-   as they stood at the end of the pass before, until no such cell is left. A cell
-   depends only on earlier waves and passes, so a resumed run gives the same file.
+   as they stood at the end of the pass before, until no such cell is left (a cell's
+   task of a pass starts as soon as it and its neighbours have ended the pass
+   before). A cell depends only on earlier waves and passes, so a resumed run gives
+   the same file.
 3. From a start (gains `g`, cycle `z` at set-point `s0`) to the cell's set-point `s`:
    the path `s0 -> s` is cut into `n` equal steps (`n = 1`, then `subdivisions`); at
    each, Newton from the last cycle with the gains so far, then gradient steps on the
@@ -524,9 +526,11 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
     Pass 0 solves the cells wave by wave. Each later pass retries, from the records as
     they stood at the end of the pass before, every uncertified cell next to a
     certified one it has not started from yet; the passes end when none is left (or
-    after `max_passes`). `workers > 1`: the cells of a wave (of a pass, of the screen)
-    run in that many worker processes at once (`_worker_pool`); the file is the same
-    (a cell depends only on its starts), the log lines of a cell come when it ends."""
+    after `max_passes`). A cell's task of a pass starts as soon as it and its
+    neighbours have ended the pass before (`passes`). `workers > 1`: the cells of a
+    wave (of a pass, of the screen) run in that many worker processes at once
+    (`_worker_pool`); the file is the same (a cell depends only on its starts), the
+    log lines of a cell come when it ends."""
     if isinstance(workers, bool) or not (isinstance(workers, (int, np.integer))
                                          and workers >= 1):
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")
@@ -586,51 +590,59 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
             saved.add((i, j))
         return rec
 
-    def run_all(tasks, each=None):
-        """`{(i, j): record}` of the tasks `(i, j, pass, starts (None: the screen),
-        tried)`, each saved as it finishes; in parallel on the workers when there are
-        several (a cell depends only on its task). `each()` after every cell."""
-        out = {}
-        todo = []
-        for task in tasks:
-            if task[:3] in done:
-                out[task[:2]] = done[task[:3]]
-                if each is not None:
-                    each()
-            else:
-                todo.append(task)
-        if pool[0] is not None and len(todo) > 1:
-            from concurrent.futures import as_completed
-            from concurrent.futures.process import BrokenProcessPool
+    inflight: dict = {}  # on the workers: future -> (task, its `ended`)
 
-            futures = {pool[0].submit(_job, spec, *task[:2], task[3]): task
-                       for task in todo}
-            try:
-                for f in as_completed(futures):
-                    task = futures[f]
-                    try:
-                        res = f.result()
-                    except BrokenProcessPool:
-                        raise
-                    except Exception as e:  # noqa: BLE001  (one cell never takes the
-                        # atlas down; e.g. a record that does not pickle)
-                        msg = f"{type(e).__name__}: {e}"
-                        res = ({"status": "error", "message": msg, "start": ""}, [],
-                               [f"cell ({spec.xd_c_des[task[0]]:g}, "
-                                f"{spec.l0_des[task[1]]:g}): error {msg}"])
-                    out[task[:2]] = finish(task, *res)
-                    if each is not None:
-                        each()
-            except BrokenProcessPool as e:  # a worker died: the rest runs here
-                log(f"atlas: a worker process died ({e}); the remaining cells run in "
-                    f"this process")
-                pool[0].shutdown(wait=False, cancel_futures=True)
-                pool[0] = None
-            todo = [t for t in todo if t[:2] not in out]
-        for task in todo:
-            out[task[:2]] = finish(task, *_job(spec, *task[:2], task[3], log))
-            if each is not None:
-                each()
+    def launch(task, ended):
+        """Start `task` `(i, j, pass, starts (None: the screen), tried)`: its record
+        from the interrupted run, on a worker, or here; `ended(task, res)` when it
+        ends (`res`: `_job`'s result; None: the saved record)."""
+        if task[:3] in done:
+            ended(task, None)
+        elif pool[0] is not None:
+            inflight[pool[0].submit(_job, spec, *task[:2], task[3])] = (task, ended)
+        else:
+            ended(task, _job(spec, *task[:2], task[3], log))
+
+    def wait_some():
+        """Wait until a task on the workers ends, and end every one that has (a worker
+        that died: the tasks in flight run here, and the rest too)."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        fin, _ = wait(inflight, return_when=FIRST_COMPLETED)
+        try:
+            for f in fin:
+                task, ended = inflight[f]
+                try:
+                    res = f.result()
+                except BrokenProcessPool:
+                    raise
+                except Exception as e:  # noqa: BLE001  (one cell never takes the
+                    # atlas down; e.g. a record that does not pickle)
+                    res = _failed(spec, task, e)
+                del inflight[f]
+                ended(task, res)
+        except BrokenProcessPool as e:
+            log(f"atlas: a worker process died ({e}); the remaining cells run in "
+                f"this process")
+            pool[0].shutdown(wait=False, cancel_futures=True)
+            pool[0] = None
+            for task, ended in sorted(inflight.values(), key=lambda t: t[0][:3]):
+                ended(task, _job(spec, *task[:2], task[3], log))
+            inflight.clear()
+
+    def run_all(tasks):
+        """`{(i, j): record}` of the tasks, each saved as it ends; in parallel on the
+        workers when there are some (a cell depends only on its task)."""
+        out = {}
+
+        def ended(task, res):
+            out[task[:2]] = done[task[:3]] if res is None else finish(task, *res)
+
+        for task in tasks:
+            launch(task, ended)
+        while inflight:
+            wait_some()
         return out
 
     def tick(q):
@@ -642,52 +654,108 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
         if workers > 1:
             pool[0] = _worker_pool(workers)
 
-        def bar_step():
-            if bar is not None:
-                bar.update(1)
-            tick(0)
+        def passes(q0, waves=False):
+            """Continuation passes after pass `q0` (`waves`: pass 0 first, the waves);
+            returns the last pass's number.
 
-        for k in range(int(dist.max()) + 1):  # pass 0: the waves
-            tasks = []
-            for i, j in zip(*np.nonzero(dist == k), strict=True):
-                i, j = int(i), int(j)
+            The tasks are those of passes run one after the other (pass `p` retries,
+            from the records as they stood at the end of pass `p - 1`, every
+            uncertified cell next to a certified one it has not started from), but a
+            cell's task of pass `p` starts as soon as that cell and its neighbours
+            have ended pass `p - 1`, not when the whole pass has: the same tasks with
+            the same inputs (so the same file), without idle workers at the end of
+            each pass. A cell gets a task in pass `p` only if it or a neighbour had one
+            in pass `p - 1`, so no cell decides a pass beyond the last task's pass + 1,
+            and when nothing runs and nothing can be decided the passes are over. So
+            too the waves: a cell of wave `k` starts as soon as its neighbours of wave
+            `k - 1` have ended."""
+            last = None if max_passes is None else q0 + max_passes
+            if waves:  # (every cell a seed reaches: a task in pass 0)
+                hist = {(int(i), int(j)): [] for i, j in zip(*np.nonzero(dist >= 0),
+                                                              strict=True)}
+                through = dict.fromkeys(hist, q0 - 1)
+            else:
+                hist = {c: [(q0, r)] for c, r in records.items()}  # (pass, record)
+                through = dict.fromkeys(records, q0)  # each cell's records known to here
+            top = [q0]  # the highest pass that holds a task
+            busy: dict = {}  # cell -> its task in flight
+
+            def at(c, q):
+                return next(r for p, r in reversed(hist[c]) if p <= q)
+
+            def ended(task, res):
+                """A task's end (`res` None: its record from the interrupted run)."""
+                c, q = task[:2], task[2]
+                rec = done[task[:3]] if res is None else finish(task, *res)
+                hist[c].append((q, rec))
+                records[c] = rec
+                through[c] = q
+                del busy[c]
+                if q == 0 and bar is not None:
+                    bar.update(1)
+                tick(top[0])
+
+            def wave_task(c):
+                """A cell's task of pass 0 once its neighbours of the wave before have
+                ended (None: not yet)."""
+                k = int(dist[c])
                 if k == 0:
                     from .presets import get
 
-                    starts = [{"gains": get(n).gains, "z": get(n).z,
-                               "setpoint": get(n).setpoint, "from": n}
-                              for n in seeds[(i, j)]]
-                else:
-                    starts = _starts_from(spec, [
-                        records[c] for c in _neighbours(i, j)
-                        if c in records and dist[c] == k - 1
-                        and records[c]["status"] == "certified"])
-                tasks.append((i, j, 0, starts, []))
-            records.update(run_all(tasks, bar_step))
+                    return (*c, 0, [{"gains": get(n).gains, "z": get(n).z,
+                                     "setpoint": get(n).setpoint, "from": n}
+                                    for n in seeds[c]], [])
+                before = [n for n in _neighbours(*c) if n in hist and dist[n] == k - 1]
+                if any(through[n] < 0 for n in before):
+                    return None
+                return (*c, 0, _starts_from(spec, [
+                    hist[n][0][1] for n in before
+                    if hist[n][0][1]["status"] == "certified"]), [])
 
-        def passes(q):
-            """Continuation passes after pass `q`; returns the last pass's number."""
-            n = 0
-            while max_passes is None or n < max_passes:
-                snap = dict(records)
-                tasks = []
-                for (i, j), r in sorted(snap.items()):
-                    if r["status"] == "certified":
-                        continue
-                    cand = [snap[c] for c in _neighbours(i, j) if c in snap
-                            and snap[c]["status"] == "certified"
-                            and f"cell {c[0]},{c[1]}" not in r["tried"]]
-                    if cand:
-                        tasks.append((i, j, q + 1, _starts_from(spec, cand), r["tried"]))
-                new = run_all(tasks)
-                if not new:
-                    break
-                q, n = q + 1, n + 1
-                records.update(new)
-                tick(q)
-            return q
+            def decide():
+                """Decide every cell's next pass that can be decided; the new tasks."""
+                new, moved = [], True
+                while moved:
+                    moved = False
+                    for c in sorted(through):
+                        q = through[c] + 1
+                        if q == 0 and c not in busy:
+                            task = wave_task(c)
+                            if task is not None:
+                                busy[c] = task
+                                new.append(task)
+                                moved = True
+                            continue
+                        if (c in busy or q > top[0] + 1
+                                or (last is not None and q > last)
+                                or any(through.get(n, q) < q - 1 for n in _neighbours(*c))):
+                            continue
+                        r = at(c, q - 1)
+                        cand = [] if r["status"] == "certified" else [
+                            at(n, q - 1) for n in _neighbours(*c) if n in hist
+                            and at(n, q - 1)["status"] == "certified"
+                            and f"cell {n[0]},{n[1]}" not in r["tried"]]
+                        if cand:
+                            task = (*c, q, _starts_from(spec, cand), r["tried"])
+                            busy[c] = task
+                            top[0] = max(top[0], q)
+                            new.append(task)
+                        else:
+                            through[c] = q
+                        moved = True
+                return new
 
-        q = passes(0)
+            while True:
+                new = decide()
+                for task in new:
+                    launch(task, ended)
+                if not inflight:  # (the tasks ended here: decide again, until none)
+                    if not new:
+                        return top[0]
+                    continue
+                wait_some()
+
+        q = passes(0, waves=True)
         while spec.screen > 0:  # the screen where continuation failed, then passes
             # from what it certified; each cell is screened once
             new = run_all([(i, j, q + 1, None, r["tried"])
@@ -729,6 +797,14 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
         write_dataset(ds, out)
         shutil.rmtree(parts, ignore_errors=True)
     return ds
+
+
+def _failed(spec, task, e) -> tuple:
+    """`_job`'s result for a cell whose worker raised `e` (one cell never takes the
+    atlas down): an `error` record, no start tried, one log line."""
+    msg = f"{type(e).__name__}: {e}"
+    return ({"status": "error", "message": msg, "start": ""}, [],
+            [f"cell ({spec.xd_c_des[task[0]]:g}, {spec.l0_des[task[1]]:g}): error {msg}"])
 
 
 def _job(spec, i, j, starts, log=None):
