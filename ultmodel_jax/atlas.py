@@ -10,10 +10,9 @@ set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
    cells of wave `k - 1` next to it (their gains and cycles; the one with the smallest
    max |lambda| first, at most `max_starts` of them). Then passes: each retries every
    uncertified cell next to a certified cell it has not started from, from the records
-   as they stood at the end of the pass before, until no such cell is left (a cell's
-   task of a pass starts as soon as it and its neighbours have ended the pass
-   before). A cell depends only on earlier waves and passes, so a resumed run gives
-   the same file.
+   as they stood at the end of the pass before, until no such cell is left (a cell
+   starts as soon as its neighbours have ended the wave or pass before). A cell
+   depends only on earlier waves and passes, so a resumed run gives the same file.
 3. From a start (gains `g`, cycle `z` at set-point `s0`) to the cell's set-point `s`:
    the path `s0 -> s` is cut into `n` equal steps (`n = 1`, then `subdivisions`); at
    each, Newton from the last cycle with the gains so far, then gradient steps on the
@@ -526,8 +525,9 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
     Pass 0 solves the cells wave by wave. Each later pass retries, from the records as
     they stood at the end of the pass before, every uncertified cell next to a
     certified one it has not started from yet; the passes end when none is left (or
-    after `max_passes`). A cell's task of a pass starts as soon as it and its
-    neighbours have ended the pass before (`passes`). `workers > 1`: the cells of a
+    after `max_passes`). A cell of a wave starts as soon as its neighbours of the wave
+    before have ended, a cell's task of a pass as soon as it and its neighbours have
+    ended the pass before (`passes`). `workers > 1`: the cells of a
     wave (of a pass, of the screen) run in that many worker processes at once
     (`_worker_pool`); the file is the same (a cell depends only on its starts), the
     log lines of a cell come when it ends."""
@@ -677,6 +677,7 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
             else:
                 hist = {c: [(q0, r)] for c, r in records.items()}  # (pass, record)
                 through = dict.fromkeys(records, q0)  # each cell's records known to here
+            cells = sorted(through)
             top = [q0]  # the highest pass that holds a task
             busy: dict = {}  # cell -> its task in flight
 
@@ -717,7 +718,7 @@ def atlas(spec: AtlasSpec, out: str | None = None, *, progress: bool = False,
                 new, moved = [], True
                 while moved:
                     moved = False
-                    for c in sorted(through):
+                    for c in cells:
                         q = through[c] + 1
                         if q == 0 and c not in busy:
                             task = wave_task(c)
