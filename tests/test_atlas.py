@@ -520,6 +520,68 @@ def test_screen_cell_certifies_from_a_screened_box_and_certify_agrees(monkeypatc
     np.testing.assert_allclose(again["z"], rec["z"], atol=1e-9)
 
 
+def test_a_stable_gait_that_falls_gets_robustness_steps_until_it_certifies(monkeypatch):
+    # `_reach` with stand-ins for Newton, the speed, the tuning and the certification:
+    # the end's gait is stable and on speed (so the plain tuning's convergence test is
+    # met at once) but falls from -7.5 %; the robustness stage must take its steps in
+    # rounds (each a fixed number of iterations, kept stable and on speed), certify
+    # after each round, and stop at the first certified round, at `max_tune` steps, at
+    # a round without an accepted step, or when the term cannot be evaluated
+    import dataclasses
+    import types
+
+    from ultmodel_jax import cycles, tuning
+
+    conv = cycles.CycleResult.CONVERGED
+    monkeypatch.setattr(cycles, "find_limit_cycle", lambda p, s, th, z0, **kw:
+                        types.SimpleNamespace(result=conv, z=np.asarray(z0),
+                                              spectral_radius=0.5))
+    monkeypatch.setattr(tuning, "cycle_speed", lambda z, p, s, th, o: s.xd_c_des)
+    state = {}
+
+    def tune(params, setpoints, thresholds, *, z0, objective, iterations=None,
+             keep_certified=False, **kw):
+        if objective.robustness == 0:  # the plain stage: its test is met, no step
+            return types.SimpleNamespace(history=[], params=params, cycle_after=types.
+                                         SimpleNamespace(result=conv, z=np.asarray(z0)))
+        state["calls"].append((iterations, keep_certified))
+        if state["raise"]:
+            raise ValueError("the perturbed start falls within its hops")
+        ok = state["accept"]
+        return types.SimpleNamespace(
+            history=[types.SimpleNamespace(accepted=ok)] * iterations,
+            params=dataclasses.replace(params, c=float(params.c) + ok),
+            cycle_after=types.SimpleNamespace(result=conv, z=np.asarray(z0)))
+
+    def certify(params, setpoints, thresholds=None, *, z0, **kw):
+        rounds = float(params.c) - 3000.0
+        return {"status": "certified" if rounds >= state["need"] else "falls",
+                "z": list(z0), "rounds": rounds, "gains": {"c": float(params.c)}}
+
+    monkeypatch.setattr(tuning, "tune_gains", tune)
+    monkeypatch.setattr(A, "certify", certify)
+    start = {"gains": {"c": 3000.0}, "z": np.ones(9), "setpoint": (5.0, 0.087)}
+    lines = []
+
+    def run(need, max_tune=60, accept=True, fail=False):
+        state.update(calls=[], need=need, accept=accept, **{"raise": fail})
+        spec = A.AtlasSpec(xd_c_des=(4.8, 5.0), l0_des=(0.087,), seeds=(SEED,),
+                           gains=("c",), max_tune=max_tune, subdivisions=1)
+        return A._reach(spec, start, (4.8, 0.087), lines.append), state["calls"]
+
+    rec, calls = run(need=3)
+    assert rec["status"] == "certified" and rec["rounds"] == 3
+    assert calls == [(A.ROBUST_ROUND, True)] * 3 and rec["tune_steps"] == 3 * A.ROBUST_ROUND
+    rec, calls = run(need=9, max_tune=25)  # 10 + 10 + 5 steps, never certified
+    assert rec["status"] == "falls" and rec["rounds"] == 0  # the record it started from
+    assert [c[0] for c in calls] == [10, 10, 5] and rec["tune_steps"] == 25
+    rec, calls = run(need=1, accept=False)  # no step accepted: one round only
+    assert rec["status"] == "falls" and len(calls) == 1
+    rec, calls = run(need=1, fail=True)
+    assert rec["status"] == "falls" and len(calls) == 1
+    assert "robustness tuning at (4.8, 0.087)" in lines[-1]
+
+
 def test_the_screen_runs_once_on_each_cell_continuation_left(monkeypatch, tmp_path):
     # the atlas's screen pass: after the continuation passes, every uncertified cell
     # is screened once (`screen_cell`, faked here), its record is the cell's, and a

@@ -19,7 +19,8 @@ set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
    gains (`tuning.tune_gains`: stability and speed terms, plus the posture term when a
    band is given) where the cycle is not stable or its speed misses `xd_c_des`; where
    the end's gait is stable and on speed but falls from the -7.5 % start, gradient
-   steps with the robustness term too (`Objective.robustness`).
+   steps with the robustness term too (`Objective.robustness`; `_robust`: rounds of
+   `ROBUST_ROUND` steps, certified after each, up to `max_tune` steps).
 4. Certification, independent of the optimiser (`certify`): Newton anew from the found
    cycle with the found gains, residual <= 1e-9, max |lambda| <= 0.9, mean speed within
    2 % of `xd_c_des`, 100 steps survived from the apex lowered by 7.5 % in a separate
@@ -72,6 +73,7 @@ RADIUS = 0.9
 SPEED_TOL = 0.02
 FRACTION = 0.075
 N_STEPS = 100
+ROBUST_ROUND = 10  # robustness-stage gradient steps between certifications
 #: screened gain sets tuned in turn per cell by the screen pass (`screen_cell`)
 SCREEN_CANDIDATES = 3
 #: `max_drop`'s bracket width at most (`perturbation.largest_survived`)
@@ -388,23 +390,8 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
         rec = certify(_params(spec.params, gains), Setpoints(*s1), spec.thresholds, z0=z,
                       opts=spec.opts, posture=spec.posture, drop=False)
         if rec["status"] == "falls":
-            p = _params(spec.params, gains)
-            try:
-                r = tune_gains(p, Setpoints(*s1), spec.thresholds, z0=np.asarray(rec["z"]),
-                               gains=spec.gains, objective=_objective(spec.posture, True),
-                               max_iterations=spec.max_tune, target_radius=RADIUS,
-                               speed_tol=SPEED_TOL, opts=spec.opts)
-                tune_steps += len(r.history)
-                if r.cycle_after.result == CycleResult.CONVERGED:
-                    g2 = dict(gains, **{n_: float(getattr(r.params, n_))
-                                        for n_ in spec.gains})
-                    rec2 = certify(_params(spec.params, g2), Setpoints(*s1),
-                                   spec.thresholds, z0=r.cycle_after.z, opts=spec.opts,
-                                   posture=spec.posture, drop=False)
-                    if rec2["status"] == "certified":
-                        rec = rec2
-            except ValueError as e:
-                log(f"  robustness tuning at ({s1[0]:g}, {s1[1]:g}): {e}")
+            rec, steps = _robust(spec, gains, rec, Setpoints(*s1), log)
+            tune_steps += steps
         rec["tune_steps"] = tune_steps
         rec["path_steps"] = n
         if rec["status"] == "certified":
@@ -413,6 +400,45 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
     if last is None:
         return {"status": "no_cycle", "tune_steps": tune_steps}
     return last
+
+
+def _robust(spec: AtlasSpec, gains: dict, rec: dict, setpoints: Setpoints,
+            log) -> tuple:
+    """The robustness stage of step 3 for a gait that is stable and on speed but falls
+    from the -7.5 % start (`rec`): gradient steps on the gains with the robustness
+    term too, in rounds of `ROBUST_ROUND` steps (`tune_gains(iterations=...)`: its own
+    convergence test is met at the start, so it would take none), the gait certified
+    anew after each round, until it certifies, a round accepts no step, or `max_tune`
+    steps were taken. Without a posture band every step must keep the gait stable and
+    on speed (`keep_certified`); with one, the steps may also bring the posture into
+    the band. Returns `(record, steps)`: the certified record, else `rec`."""
+    from .cycles import CycleResult
+    from .tuning import tune_gains
+
+    steps = 0
+    z = np.asarray(rec["z"], float)
+    while steps < spec.max_tune:
+        try:
+            r = tune_gains(_params(spec.params, gains), setpoints, spec.thresholds, z0=z,
+                           gains=spec.gains, objective=_objective(spec.posture, True),
+                           iterations=min(ROBUST_ROUND, spec.max_tune - steps),
+                           target_radius=RADIUS, speed_tol=SPEED_TOL,
+                           keep_certified=spec.posture is None, opts=spec.opts)
+        except ValueError as e:  # the perturbed start falls within the term's hops
+            log(f"  robustness tuning at ({float(setpoints.xd_c_des):g}, "
+                f"{float(setpoints.l0_des):g}): {e}")
+            break
+        steps += len(r.history)
+        if (not any(h.accepted for h in r.history)
+                or r.cycle_after.result != CycleResult.CONVERGED):
+            break
+        gains = dict(gains, **{n: float(getattr(r.params, n)) for n in spec.gains})
+        z = np.asarray(r.cycle_after.z, float)
+        again = certify(_params(spec.params, gains), setpoints, spec.thresholds, z0=z,
+                        opts=spec.opts, posture=spec.posture, drop=False)
+        if again["status"] == "certified":
+            return again, steps
+    return rec, steps
 
 
 def screen_cell(spec: AtlasSpec, setpoint, log=None) -> dict:
