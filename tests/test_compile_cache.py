@@ -211,3 +211,55 @@ def test_static_options_have_one_text_in_every_process():
     assert cc.stable_text(a) == cc.stable_text(b)
     assert cc.stable_text(a) != cc.stable_text(("apex", u.SolverOptions(rtol=1e-8),
                                                 1e-11, 30))
+
+
+_DEVICES_RUN = """
+import sys, threading
+import jax, jax.numpy as jnp, numpy as np
+import ultmodel_jax as u
+from ultmodel_jax import compile_cache as cc
+cc.configure(sys.argv[1])
+f = jax.jit(lambda p, x: {"y": p.c * jnp.sin(x) + jnp.linalg.solve(
+    jnp.eye(3) + x[:3, None], x[:3]).sum(), "p": p})
+d0, d1 = jax.devices()
+on = lambda d, c: jax.device_put((u.Params(c=c), jnp.arange(5.0)), d)
+if sys.argv[2] == "threads":  # both devices at once: one compiles, the other loads
+    res = {}
+    def get(d):
+        res[d.id] = cc.compile_program("devices", f, on(d, 2.0), d)
+    ts = [threading.Thread(target=get, args=(d,)) for d in (d0, d1)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    print(sorted(res[d.id][1] for d in (d0, d1)))
+    sys.exit()
+a, loaded_a = cc.compile_program("devices", f, on(d0, 2.0), d0)
+b, loaded_b = cc.compile_program("devices", f, on(d1, 2.0), d1)
+ya, yb = a(*on(d0, 3.0))["y"], b(*on(d1, 3.0))["y"]
+try:
+    b(*on(d0, 3.0))
+    wrong = "ran"
+except ValueError:
+    wrong = "refused"
+same = bool((np.asarray(ya) == np.asarray(yb)).all())
+print(loaded_a, loaded_b, yb.devices() == {d1}, same, wrong)
+"""
+
+
+@pytest.mark.parametrize("how", ["one after the other", "threads"])
+def test_a_cpu_program_compiled_for_one_device_loads_onto_another(tmp_path, how):
+    # a sweep on several CPU devices (or processes) compiles its programs once: the
+    # key names no CPU device, and the program loads onto the other device, runs
+    # there, gives the same bits and refuses arguments on the first device
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 "
+               + os.environ.get("XLA_FLAGS", "").replace(
+                   "--xla_force_host_platform_device_count=1", ""))
+    env.pop("JAX_COMPILATION_CACHE_DIR")
+    out = subprocess.run([sys.executable, "-c", _DEVICES_RUN, str(tmp_path),
+                          how.split()[0]], env=env, capture_output=True, text=True,
+                         check=True).stdout.split("\n")[-2]
+    assert out == ("[False, True]" if how == "threads" else
+                   "False True True True refused")
+    assert len(os.listdir(tmp_path / "programs")) == 1

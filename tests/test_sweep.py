@@ -241,9 +241,17 @@ def _free_port():
         return s.getsockname()[1]
 
 
-SWEEP_ARGS = ["--xd-des", "2.45:2.55:3", "--l0-des", "0.045:0.055:2", "--set", "c=3800",
+SWEEP_ARGS = ["--xd-des", "2.45:2.55:6", "--l0-des", "0.045:0.055:2", "--set", "c=3800",
               "--state", "[" + ", ".join(repr(float(v)) for v in MULTI_STEP_START) + "]",
-              "--steps", "6", "--lanes", "2", "--chunk", "2", "--json"]
+              "--steps", "6", "--lanes", "4", "--chunk", "2", "--json"]
+
+
+def _devices_flags(n):
+    # the suite's XLA_FLAGS (conftest) with n host devices: the engine's programs are
+    # the same as the tests' in this process (a CPU program's cache key names no device)
+    flags = [f for f in os.environ["XLA_FLAGS"].split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    return {"XLA_FLAGS": " ".join([f"--xla_force_host_platform_device_count={n}", *flags])}
 
 
 def _cli(args, env_extra, **kw):
@@ -253,28 +261,35 @@ def _cli(args, env_extra, **kw):
                             text=True, **kw)
 
 
+def _stats(p):
+    out = p.stdout.read()
+    assert p.wait(timeout=600) == 0, out
+    return strict_json(out.strip().splitlines()[-1])["stats"]
+
+
 @pytest.mark.slow
 def test_two_devices_and_two_processes_equal_one(tmp_path):
+    # 12 cells on 4 lanes per device: each device refills its lanes. The engine's
+    # program is compiled (or loaded) once, by the first run: the second loads it onto
+    # both its devices, and each of the two processes onto its own device
     one = str(tmp_path / "one.nc")
-    p = _cli(SWEEP_ARGS + ["--out", one],
-             {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
-    assert p.wait(timeout=600) == 0, p.stdout.read()
+    first = _stats(_cli(SWEEP_ARGS + ["--out", one], _devices_flags(1)))
+    assert first["programs_compiled"] + first["programs_loaded"] == 2
     two_dev = str(tmp_path / "two_dev.nc")
-    p = _cli(SWEEP_ARGS + ["--out", two_dev],
-             {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
-    assert p.wait(timeout=600) == 0, p.stdout.read()
+    st = _stats(_cli(SWEEP_ARGS + ["--out", two_dev], _devices_flags(2)))
+    assert (st["devices"], st["programs_compiled"], st["programs_loaded"]) == (2, 0, 4)
     multi = str(tmp_path / "multi.nc")
     port = _free_port()
     procs = [_cli(SWEEP_ARGS + ["--out", multi, "--coordinator", f"127.0.0.1:{port}",
                                 "--num-processes", "2", "--process-id", str(i)],
-                  {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+                  _devices_flags(1))
              for i in range(2)]
     for pr in procs:
-        assert pr.wait(timeout=600) == 0, pr.stdout.read()
+        st = _stats(pr)
+        assert (st["programs_compiled"], st["programs_loaded"]) == (0, 2)
     a, b, c = open_sweep(one), open_sweep(two_dev), open_sweep(multi)
-    _same_cells(a, b)
-    for name in ("steps_to_fall", "result", "apex_state", "t_end"):
-        np.testing.assert_array_equal(a[name].values, c[name].values)
+    _identical(a, b)
+    _identical(a, c)
     with open(one, "rb") as f1, open(multi, "rb") as f2:
         assert f1.read() == f2.read()
 

@@ -17,7 +17,9 @@ and the scripts under `sweeps/` turn the caches on (`configure()`; `--no-cache` 
 Entries are written to a temporary file and renamed, so processes can share the
 directory. A program's key holds everything its binary depends on: the package's
 source (a hash of its files), the JAX, jaxlib and XLA versions, `XLA_FLAGS`, the
-device, the argument shapes and dtypes, and the static options. Only load a cache
+device's platform and kind (and, except on CPU, its id and the number of devices: a
+CPU program is loaded onto any CPU device), the argument shapes and dtypes, and the
+static options. Only load a cache
 directory you wrote yourself: loading a serialized executable can run its code.
 """
 
@@ -25,9 +27,11 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import os
 import pickle
+import re
 import threading
 
 import jax
@@ -98,17 +102,29 @@ def _source_hash() -> str:
     return h.hexdigest()
 
 
+_DEVICE_COUNT_FLAG = re.compile(r"--xla_force_host_platform_device_count=\S*")
+
+
 def _key(name: str, args, device, extra) -> str:
+    """The program's key. On CPU it names no device and no device count (the flag
+    that sets it is left out): a program compiled for one CPU device is loaded onto
+    the others (`_load`), so a sweep on several devices, or in several processes,
+    compiles once. On other platforms the device's id and the local device count are
+    part of the key."""
     import jaxlib
 
     leaves, tree = jax.tree_util.tree_flatten(args)
     avals = [(tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
              for a in leaves]
+    flags = os.environ.get("XLA_FLAGS", "")
+    cpu = device.platform == "cpu"
+    if cpu:
+        flags = " ".join(_DEVICE_COUNT_FLAG.sub("", flags).split())
     material = {
         "name": name, "source": _source_hash(), "jax": jax.__version__,
         "jaxlib": jaxlib.__version__, "platform": device.platform,
-        "device_kind": device.device_kind, "device_id": device.id,
-        "devices": jax.local_device_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "device_kind": device.device_kind, "device_id": None if cpu else device.id,
+        "devices": None if cpu else jax.local_device_count(), "xla_flags": flags,
         "tree": str(tree), "avals": avals, "extra": extra,
     }
     return hashlib.sha256(json.dumps(material, sort_keys=True, default=str).encode()
@@ -169,9 +185,11 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     cache when it is on. Returns `(compiled, loaded)`; `loaded`: it came from disk (no
     tracing, no compiling). A cache entry that does not load is compiled anew.
     `lower_lock`: a lock held while tracing and lowering, so that threads compiling one
-    function for several devices trace it once (jit's trace cache serves the others)
-    and compile in parallel. `disk=False`: this process only (for a program whose
-    static options have no stable text to key it by).
+    function for several devices trace it once (jit's trace cache serves the others).
+    With the cache on, threads that ask for one program (one key: on CPU, whatever the
+    device) wait for the first, which compiles and stores it, and load it: a sweep on
+    several CPU devices compiles once, not once per device. `disk=False`: this process
+    only (for a program whose static options have no stable text to key it by).
 
     An executable that JAX's persistent cache returned is not stored: serialized
     again, it lacks the kernels' code (measured with jax 0.10.2 on CPU: such a file
@@ -184,30 +202,21 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     from jax.experimental import serialize_executable as se
 
     d = current_dir() if disk else None
-    path = None
-    if d is not None:
-        path = os.path.join(d, "programs", _key(name, args, device, extra) + ".pkl")
+    if d is None:
+        return _compile(jitted, args, lower_lock, fresh=False), False
+    key = _key(name, args, device, extra)
+    path = os.path.join(d, "programs", key + ".pkl")
+    # threads that need one program for several devices: the first compiles and
+    # stores it, the others wait here and load it onto their devices
+    with _KEY_LOCKS_LOCK:
+        key_lock = _KEY_LOCKS.setdefault(key, threading.Lock())
+    with key_lock:
         if os.path.exists(path):
             try:
-                _initialize_kernels()
-                with open(path, "rb") as f:
-                    blob, in_ex, out_ex = pickle.load(f)
-                in_tree = jax.tree_util.tree_structure(in_ex)
-                out_tree = jax.tree_util.tree_structure(out_ex)
-                return se.deserialize_and_load(blob, in_tree, out_tree,
-                                               execution_devices=[device]), True
+                return _load(path, device), True
             except Exception:  # noqa: BLE001  (a stale or broken entry: compile anew)
                 pass
-    if lower_lock is None:
-        lowered = jitted.lower(*args)
-    else:
-        with lower_lock:
-            lowered = jitted.lower(*args)
-    _tls.xla_hit = False
-    compiled = lowered.compile()
-    if path is not None and _tls.xla_hit:
-        compiled = _compile_fresh(lowered)
-    if path is not None:
+        compiled = _compile(jitted, args, lower_lock, fresh=True)
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
             # treedefs of equinox modules do not pickle; example trees do
@@ -219,4 +228,69 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
             os.replace(tmp, path)
         except Exception:  # noqa: BLE001  (a cache that cannot be written: run on)
             pass
-    return compiled, False
+        return compiled, False
+
+
+_KEY_LOCKS: dict[str, threading.Lock] = {}
+_KEY_LOCKS_LOCK = threading.Lock()
+
+
+def _compile(jitted, args, lower_lock, fresh: bool):
+    """Lower (holding `lower_lock`) and compile; `fresh`: not an executable that JAX's
+    persistent cache returned (see `compile_program`)."""
+    if lower_lock is None:
+        lowered = jitted.lower(*args)
+    else:
+        with lower_lock:
+            lowered = jitted.lower(*args)
+    _tls.xla_hit = False
+    compiled = lowered.compile()
+    if fresh and _tls.xla_hit:
+        compiled = _compile_fresh(lowered)
+    return compiled
+
+
+def _load(path: str, device):
+    """The serialized program at `path`, loaded onto `device`. On CPU it may have
+    been compiled for another device: the device it names, and the executable's
+    device assignment, are replaced by `device` (with jax 0.10.2 on CPU this runs the
+    same code on the other device, bit for bit: tests)."""
+    from jax.experimental import serialize_executable as se
+
+    _initialize_kernels()
+    with open(path, "rb") as f:
+        blob, in_ex, out_ex = pickle.load(f)
+    in_tree = jax.tree_util.tree_structure(in_ex)
+    out_tree = jax.tree_util.tree_structure(out_ex)
+    if device.platform != "cpu":
+        return se.deserialize_and_load(blob, in_tree, out_tree,
+                                       execution_devices=[device])
+    unloaded, args_info, no_kwargs = _on_device_unpickler()(
+        io.BytesIO(blob), device.client, [device]).load()
+    return jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info),
+                               out_tree, no_kwargs=no_kwargs)
+
+
+@functools.cache
+def _on_device_unpickler():
+    """JAX's unpickler of serialized executables (`serialize_executable`), with every
+    device it names, and the executable's device assignment, set to the one
+    execution device it is given."""
+    import numpy as np
+    from jax._src.lib import xla_client as xc
+    from jax.experimental import serialize_executable as se
+
+    class OnDevice(se._JaxPjrtUnpickler):
+        def persistent_load(self, pid):
+            dev = self.execution_devices[0]
+            if pid[0] == "device":
+                return dev
+            if pid[0] == "exec":
+                opts = xc.CompileOptions()
+                opts.device_assignment = xc.DeviceAssignment.create(np.array([[dev.id]]))
+                return self.backend.deserialize_executable(
+                    pid[1], executable_devices=self.execution_devices,
+                    compile_options=opts)
+            return super().persistent_load(pid)
+
+    return OnDevice
