@@ -206,12 +206,17 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
         return _compile(jitted, args, lower_lock, fresh=False), False
     key = _key(name, args, device, extra)
     path = os.path.join(d, "programs", key + ".pkl")
+    if os.path.exists(path):  # (threads load in parallel)
+        try:
+            return _load(path, device), True
+        except Exception:  # noqa: BLE001  (a stale or broken entry: compile anew)
+            pass
     # threads that need one program for several devices: the first compiles and
     # stores it, the others wait here and load it onto their devices
     with _KEY_LOCKS_LOCK:
         key_lock = _KEY_LOCKS.setdefault(key, threading.Lock())
     with key_lock:
-        if os.path.exists(path):
+        if os.path.exists(path):  # stored meanwhile by another thread
             try:
                 return _load(path, device), True
             except Exception:  # noqa: BLE001  (a stale or broken entry: compile anew)
