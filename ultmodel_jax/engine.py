@@ -4,8 +4,8 @@ lane refill.
 `simulate` solves each segment with `diffrax.diffeqsolve`; under `vmap` every lane then
 waits for the slowest lane of every segment, and for the slowest run of the batch. The
 engine instead runs a single `lax.while_loop` whose body is *one solver step for every
-lane*: an unrolled explicit RK step on the tableau of the chosen diffrax solver
-(`rk.step`; sweeps default to Dopri8, or e.g. Tsit5, Dopri5), diffrax's
+lane*: an explicit RK step (its stages in a loop) on the tableau of the chosen
+diffrax solver (`rk.step`; sweeps default to Dopri8, or e.g. Tsit5, Dopri5), diffrax's
 `PIDController.adapt_step_size`, and event detection by sign change, computed for all
 lanes at once in struct-of-arrays layout (`_soa_step`). A lane whose step crossed an
 event (1-4 % per iteration) waits, state frozen, until enough lanes wait (part of the

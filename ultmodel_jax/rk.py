@@ -1,15 +1,16 @@
-"""An unrolled explicit Runge-Kutta step for the sweep engine, with diffrax's own
-tableaus and dense output.
+"""The explicit Runge-Kutta step of the sweep engine, with diffrax's own tableaus
+and dense output.
 
 `diffrax`'s explicit RK solvers build their stages with a scan and tensor contractions;
 under a wide `vmap` on the CPU those become many tiny batched matrix products (about
-1.2 us per lane-step measured here for Tsit5). This step spells the stage combinations
-out as plain elementwise arithmetic on the same coefficients (diffrax's class-level
-tableau, read by `tableau(solver)`), so XLA fuses a lane-step into a few loops. Each
-stage's input and vector-field value go through `jax.lax.optimization_barrier`, meant
-to keep XLA from fusing a stage into every later stage that reads it; XLA:CPU removes
-the barriers from the compiled program (docs/developer.md). Its dense output is the
-solver's own `interpolation_cls`.
+1.2 us per lane-step measured here for Tsit5). This step spells each stage's
+combination out as plain elementwise arithmetic on the same coefficients (diffrax's
+class-level tableau, read by `tableau(solver)`), one `lax.switch` branch per stage,
+and runs the stages in a `lax.fori_loop`, so that the vector field is in the program
+once. (Until 2026-12-18 the stages were unrolled, the vector field in the program once
+per stage and once more per stage of the event polish: the engine's pool program
+compiled about 3x longer, and ran slower, docs/benchmarks.md.) Its dense output is
+the solver's own `interpolation_cls`.
 
 Supported: diffrax's explicit RK solvers whose tableau is first-same-as-last with the
 last stage at the solution: `Tsit5` and `Dopri5` are tested against `simulate`; `Dopri8` was
@@ -82,22 +83,32 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
     is the tuple of the stages' vector-field values `f_i`, from which `increments`
     makes the dense-output data diffrax's `interpolation_cls(t0=, t1=, y0=, y1=, k=)`
     expects (left to the caller, so that a batched caller can first select the few
-    lanes that need dense output)."""
-    ks = [f0]
-    for i, row in enumerate(tab.a):
-        # meant to materialise the stage's input once (otherwise every loop XLA splits
-        # the vector field into recomputes the combination); it measured faster with
-        # Tsit5, but XLA:CPU drops the barriers before fusion, and in the compiled
-        # Dopri8 pool some stage combinations are still fused into (and recomputed
-        # in) the kernels that read them (profiled 2026-12-15)
-        yi = jax.lax.optimization_barrier(_comb(y0, dt, row, ks))
-        # a barrier per stage: without it XLA:CPU fuses a stage into each of the later
-        # stages that read it and evaluates the vector field again there
-        ks.append(jax.lax.optimization_barrier(f(t0 + tab.c[i] * dt, yi, args)))
-    # FSAL: the last stage is evaluated at the solution, y1 = y0 + dt sum(b_i k_i)
-    y1 = yi
-    y_err = dt * sum(e * k for e, k in zip(tab.e, ks, strict=True) if e != 0.0)
-    return y1, y_err, ks[-1], tuple(ks)
+    lanes that need dense output).
+
+    The stages run in a `lax.fori_loop`, the vector field in its body; stage `i`'s
+    input is `_comb` of the stages before it in branch `i` of a `lax.switch`, its
+    zero coefficients skipped. (Spelt instead as one sum over a zero-padded row, the
+    coefficients as array elements, it differed from the unrolled step in the last
+    bit in 33 of 200 random steps of a test field; the switch gave none of 200.)"""
+    n = len(tab.a)
+
+    def combination(row):
+        return lambda ks: _comb(y0, dt, row, [ks[j] for j in range(len(row))])
+
+    branches = [combination(row) for row in tab.a]
+    c = jnp.asarray(tab.c[:n])
+
+    def stage(i, carry):
+        ks, _ = carry
+        yi = jax.lax.switch(i, branches, ks)
+        return ks.at[i + 1].set(f(t0 + c[i] * dt, yi, args)), yi
+
+    ks0 = jnp.zeros((n + 1,) + jnp.shape(f0), jnp.result_type(f0)).at[0].set(f0)
+    ks, y1 = jax.lax.fori_loop(0, n, stage, (ks0, jnp.asarray(y0, ks0.dtype)))
+    # FSAL: the last stage's input is the solution, y1 = y0 + dt sum(b_i k_i)
+    fs = tuple(ks[i] for i in range(n + 1))
+    y_err = dt * sum(e * k for e, k in zip(tab.e, fs, strict=True) if e != 0.0)
+    return y1, y_err, fs[-1], fs
 
 
 def increments(fs, dt):
