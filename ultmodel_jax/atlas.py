@@ -17,7 +17,8 @@ set-points `(xd_c_des, l0_des)` outward from seed cells by continuation:
    the path `s0 -> s` is cut into `n` equal steps (`n = 1`, then `subdivisions`); at
    each, Newton from the last cycle with the gains so far, then gradient steps on the
    gains (`tuning.tune_gains`: stability and speed terms, plus the posture term when a
-   band is given) where the cycle is not stable or its speed misses `xd_c_des`; where
+   band is given) where the cycle is not stable or its speed misses `xd_c_des` (and,
+   with a band, always at the end: the posture is tested at certification); where
    the end's gait is stable and on speed but falls from the -7.5 % start, gradient
    steps with the robustness term too (`Objective.robustness`; `_robust`: rounds of
    `ROBUST_ROUND` steps, certified after each, up to `max_tune` steps).
@@ -369,8 +370,12 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
             z = c.z
             speed_err = abs(float(cycle_speed(z, p, s, spec.thresholds, spec.opts))
                             / float(s.xd_c_des) - 1.0)
-            if c.spectral_radius <= RADIUS and speed_err <= SPEED_TOL and k < n:
-                continue  # an intermediate step needs no tuning
+            if c.spectral_radius <= RADIUS and speed_err <= SPEED_TOL and (
+                    k < n or spec.posture is None):
+                # stable and on speed: an intermediate step needs no tuning, nor the
+                # end without a posture band (`tune_gains` would stop at its start,
+                # after one evaluation of its objective and gradient)
+                continue
             try:
                 r = tune_gains(p, s, spec.thresholds, z0=z, gains=spec.gains,
                                objective=_objective(spec.posture if k == n else None),
