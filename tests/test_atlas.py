@@ -127,8 +127,9 @@ def test_a_cell_alone_equals_the_cell_in_the_atlas(small):
 
 
 def test_worker_processes_write_the_same_file_as_one_process(tmp_path, monkeypatch):
-    # 2 x 2 cells, all reached by Newton alone: wave 1 holds two cells, which the
-    # two workers solve at once; with workers every cell runs on them, none here
+    # 2 x 2 cells, all certified (a cell at l0_des 0.1 after gradient steps): wave 1
+    # holds two cells, which the two workers solve at once; with workers every cell
+    # runs on them, none here
     spec = A.AtlasSpec(**{**SPEC, "l0_des": (0.087, 0.1)})
     one, two = str(tmp_path / "one.nc"), str(tmp_path / "two.nc")
     A.atlas(spec, one)

@@ -19,8 +19,8 @@ directory. A program's key holds everything its binary depends on: the package's
 source (a hash of its files), the JAX, jaxlib and XLA versions, `XLA_FLAGS`, the
 device's platform and kind (and, except on CPU, its id and the number of devices: a
 CPU program is loaded onto any CPU device), the argument shapes and dtypes, and the
-static options. Only load a cache
-directory you wrote yourself: loading a serialized executable can run its code.
+static options. Only load a cache directory you wrote yourself: loading a serialized
+executable can run its code.
 """
 
 from __future__ import annotations
@@ -206,21 +206,17 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
         return _compile(jitted, args, lower_lock, fresh=False), False
     key = _key(name, args, device, extra)
     path = os.path.join(d, "programs", key + ".pkl")
-    if os.path.exists(path):  # (threads load in parallel)
-        try:
-            return _load(path, device), True
-        except Exception:  # noqa: BLE001  (a stale or broken entry: compile anew)
-            pass
+    compiled = _try_load(path, device)  # (threads load in parallel)
+    if compiled is not None:
+        return compiled, True
     # threads that need one program for several devices: the first compiles and
     # stores it, the others wait here and load it onto their devices
     with _KEY_LOCKS_LOCK:
         key_lock = _KEY_LOCKS.setdefault(key, threading.Lock())
     with key_lock:
-        if os.path.exists(path):  # stored meanwhile by another thread
-            try:
-                return _load(path, device), True
-            except Exception:  # noqa: BLE001  (a stale or broken entry: compile anew)
-                pass
+        compiled = _try_load(path, device)  # stored meanwhile by another thread?
+        if compiled is not None:
+            return compiled, True
         compiled = _compile(jitted, args, lower_lock, fresh=True)
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
@@ -253,6 +249,17 @@ def _compile(jitted, args, lower_lock, fresh: bool):
     if fresh and _tls.xla_hit:
         compiled = _compile_fresh(lowered)
     return compiled
+
+
+def _try_load(path: str, device):
+    """`_load(path, device)`, or None where there is no entry or it does not load
+    (a stale or broken entry: the caller compiles anew)."""
+    if not os.path.exists(path):
+        return None
+    try:
+        return _load(path, device)
+    except Exception:  # noqa: BLE001
+        return None
 
 
 def _load(path: str, device):
