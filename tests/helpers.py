@@ -1,6 +1,7 @@
 """Helpers shared by the tests (imported as `helpers`: tests/ is on `sys.path`)."""
 
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -13,6 +14,15 @@ from ultmodel_jax.simulation import event_list  # noqa: F401  (re-exported)
 # upright start (it completes 4 steps, then moves backwards at a touchdown).
 MULTI_STEP_START = np.array([0.0, 1.06860388, 0.32491914, 0.05, 0.18930624, 1.86269904,
                              0.0, 1.86269904, 0.0, -1.13173128])
+
+
+def devices_flags(n):
+    """`{"XLA_FLAGS": ...}` for a subprocess: the suite's flags (conftest) with `n` host
+    devices, so that its programs' cache keys are the tests' (a CPU program's key names
+    no device)."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    return {"XLA_FLAGS": " ".join([f"--xla_force_host_platform_device_count={n}", *flags])}
 
 
 

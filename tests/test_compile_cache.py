@@ -253,9 +253,9 @@ def test_a_cpu_program_compiled_for_one_device_loads_onto_another(tmp_path, how)
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 "
-               + os.environ.get("XLA_FLAGS", "").replace(
-                   "--xla_force_host_platform_device_count=1", ""))
+    from helpers import devices_flags
+
+    env = dict(os.environ, **devices_flags(2))
     env.pop("JAX_COMPILATION_CACHE_DIR")
     out = subprocess.run([sys.executable, "-c", _DEVICES_RUN, str(tmp_path),
                           how.split()[0]], env=env, capture_output=True, text=True,

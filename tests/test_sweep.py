@@ -23,7 +23,7 @@ import sys
 import diffrax
 import numpy as np
 import pytest
-from helpers import MULTI_STEP_START, strict_json
+from helpers import MULTI_STEP_START, devices_flags, strict_json
 
 import ultmodel_jax as u
 from ultmodel_jax.results import Result
@@ -246,14 +246,6 @@ SWEEP_ARGS = ["--xd-des", "2.45:2.55:6", "--l0-des", "0.045:0.055:2", "--set", "
               "--steps", "6", "--lanes", "4", "--chunk", "2", "--json"]
 
 
-def _devices_flags(n):
-    # the suite's XLA_FLAGS (conftest) with n host devices: the engine's programs are
-    # the same as the tests' in this process (a CPU program's cache key names no device)
-    flags = [f for f in os.environ["XLA_FLAGS"].split()
-             if not f.startswith("--xla_force_host_platform_device_count")]
-    return {"XLA_FLAGS": " ".join([f"--xla_force_host_platform_device_count={n}", *flags])}
-
-
 def _cli(args, env_extra, **kw):
     env = dict(os.environ, **env_extra)
     return subprocess.Popen([sys.executable, "-m", "ultmodel_jax", "sweep", *args],
@@ -273,16 +265,16 @@ def test_two_devices_and_two_processes_equal_one(tmp_path):
     # program is compiled (or loaded) once, by the first run: the second loads it onto
     # both its devices, and each of the two processes onto its own device
     one = str(tmp_path / "one.nc")
-    first = _stats(_cli(SWEEP_ARGS + ["--out", one], _devices_flags(1)))
+    first = _stats(_cli(SWEEP_ARGS + ["--out", one], devices_flags(1)))
     assert first["programs_compiled"] + first["programs_loaded"] == 2
     two_dev = str(tmp_path / "two_dev.nc")
-    st = _stats(_cli(SWEEP_ARGS + ["--out", two_dev], _devices_flags(2)))
+    st = _stats(_cli(SWEEP_ARGS + ["--out", two_dev], devices_flags(2)))
     assert (st["devices"], st["programs_compiled"], st["programs_loaded"]) == (2, 0, 4)
     multi = str(tmp_path / "multi.nc")
     port = _free_port()
     procs = [_cli(SWEEP_ARGS + ["--out", multi, "--coordinator", f"127.0.0.1:{port}",
                                 "--num-processes", "2", "--process-id", str(i)],
-                  _devices_flags(1))
+                  devices_flags(1))
              for i in range(2)]
     for pr in procs:
         st = _stats(pr)
