@@ -307,11 +307,14 @@ def dense_trajectory(sim: Simulation, params: Params | None = None,
                   for g in sorted(set(entry))]
     parts = [None] * len(ph)
     for idx, pp, ss in groups:
-        out = _dense_phases(jnp.asarray([ph[j][0] for j in idx]),
-                            jnp.asarray([ph[j][1] for j in idx]),
-                            jnp.asarray(np.stack([ph[j][2] for j in idx])),
-                            jnp.asarray([ph[j][3] for j in idx]),
-                            jnp.asarray([ph[j][4] for j in idx]), pp, ss, opts, n)
+        # the phases padded to a power of two with copies of the last (their results
+        # dropped): runs of other lengths share a program
+        pad = idx + [idx[-1]] * (int(2 ** np.ceil(np.log2(len(idx)))) - len(idx))
+        out = _dense_phases(jnp.asarray([ph[j][0] for j in pad]),
+                            jnp.asarray([ph[j][1] for j in pad]),
+                            jnp.asarray(np.stack([ph[j][2] for j in pad])),
+                            jnp.asarray([ph[j][3] for j in pad]),
+                            jnp.asarray([ph[j][4] for j in pad]), pp, ss, opts, n)
         for r, j in enumerate(idx):
             parts[j] = [np.asarray(a[r]) for a in out]
     ts, ys, taus, xis = (np.stack([parts[j][q] for j in range(len(ph))])
