@@ -133,6 +133,8 @@ def _program(name, static, fn, args):
                 TRACES[name] += 1
                 return fn(*a)
 
+            # (JAX's compile logs and profiles name the program after it)
+            traced.__name__ = traced.__qualname__ = name
             jitted = _JITTED[(name, static)] = jax.jit(traced)
     leaves, tree = jax.tree_util.tree_flatten(args)
     if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
