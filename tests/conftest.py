@@ -36,3 +36,27 @@ compile_cache.configure(os.environ["ULTMODEL_CACHE_DIR"])
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 sys.path.insert(0, os.path.dirname(__file__))
+
+# The heaviest test files first, so that the two pytest-xdist workers of the test
+# command (`-n 2 --dist loadfile`, which hands whole files to whichever worker runs low)
+# end together, instead of one starting the longest file when the other is nearly done:
+# longest-first scheduling. Seconds per file in CI on 2026-12-18 (commit 1657d9d,
+# `--durations=0`, summed per file): atlas 289, tuning 119, terrain 116, uneven_tuning
+# 106, notebook_gain_tuning 95, sweep 80, figures 68, notebooks 68, jacobians 56, cli 51,
+# cycles 46, compile_cache 45, params 21; the others 12 or less. A file not listed runs
+# after these, in collection order.
+HEAVY_FIRST = ("test_atlas.py", "test_tuning.py", "test_terrain.py",
+               "test_uneven_tuning.py", "test_notebook_gain_tuning.py", "test_sweep.py",
+               "test_figures.py", "test_notebooks.py", "test_jacobians.py",
+               "test_cli.py", "test_cycles.py", "test_compile_cache.py", "test_params.py")
+
+
+def pytest_configure(config):
+    # pytest-xdist otherwise reorders the files by their number of tests
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # (stable)

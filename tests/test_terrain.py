@@ -225,6 +225,7 @@ def test_return_map_jacobian_through_a_touchdown_on_a_step():
     z0 = jnp.asarray(PRESET.z)
     breaks = jnp.asarray([1.0])
 
+    @jax.jit  # (one program for the 21 evaluations below, not each one op by op)
     def f(z, dh):
         th = u.Thresholds(terrain=Terrain(breaks, jnp.stack([0.0 * dh, dh])))
         m = apex_map(z, p, s, th)
