@@ -67,6 +67,12 @@ def test_new_values_do_not_recompile():
     for c, xd, y_min in [(2500.0, 4.0, 0.45), (3800.0, 2.5, 0.5)]:
         p, s, t = u.with_values(u.Params(), u.Setpoints(), c=c, xd_c_des=xd, y_c_min=y_min)
         u.simulate(x0 + 0.01, p, s, thresholds=t, n_steps=2)
+    # nor another number of steps up to 128 (the step count is an array leaf; the
+    # records are cut to the run's length)
+    for n_steps in (1, 7, 100, 128):
+        sim = u.simulate(x0, n_steps=n_steps)
+        assert sim.touchdown.t.shape == (n_steps + 1,)
+        assert sim.apex.t.shape == sim.step_result.shape == (n_steps,)
     assert _simulate_jit._cache_size() == n
 
 

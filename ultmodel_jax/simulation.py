@@ -6,6 +6,7 @@ lift-off `i`, apex `i` (if the flight has one) and touchdown `i + 1`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import diffrax
@@ -99,9 +100,14 @@ def default_phi_d(x0, params: Params, setpoints: Setpoints):
     return ctl.angle_of_attack(jnp.asarray(x0)[5], params, setpoints)
 
 
-def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_k=None):
+def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_k=None,
+              limit=None):
     """The run; `advance_k(hs, touchdowns so far, thresholds, opts)` replaces
-    `advance` with the models' values (`schedule`: values that change per step)."""
+    `advance` with the models' values (`schedule`: values that change per step).
+    `n_steps`: the records' size (a Python int); `limit`: the steps run (an integer
+    array, at most `n_steps`; default `n_steps`), so that runs of other lengths share
+    a program (`simulate`); the records past `limit` stay empty."""
+    limit = n_steps if limit is None else limit
     if advance_k is None:
         def advance_k(hs, n_td, th, op):
             return advance(hs, params, setpoints, th, op)
@@ -114,11 +120,11 @@ def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_
         Events.empty(n_steps),
         jnp.asarray(0, jnp.int32),  # segments
     )
-    max_segments = 3 * n_steps + 4
+    max_segments = 3 * limit + 4
 
     def cond(carry):
         hs, n_td, *_, nseg = carry
-        return (~hs.done) & (n_td <= n_steps) & (nseg < max_segments)
+        return (~hs.done) & (n_td <= limit) & (nseg < max_segments)
 
     def body(carry):
         hs, n_td, td, lo, ap, nseg = carry
@@ -130,21 +136,21 @@ def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_
         ap = ap.put(step, (kind == KIND_APEX) & (step >= 0), new.t, new.x, new.phi_d)
         n_td = n_td + is_td.astype(jnp.int32)
         # The run is complete once touchdown N (ending step N - 1) happened.
-        new = eqx.tree_at(lambda h: h.done, new, new.done | (n_td == n_steps + 1))
+        new = eqx.tree_at(lambda h: h.done, new, new.done | (n_td == limit + 1))
         return new, n_td, td, lo, ap, nseg + 1
 
     hs, n_td, td, lo, ap, nseg = jax.lax.while_loop(cond, body, carry0)
     steps_completed = jnp.maximum(n_td - 1, 0)
     fell = hs.code != Result.COMPLETED
     # A run that ran out of segments without reason counts as a solver step-budget hit.
-    stuck = (~hs.done) & (n_td <= n_steps)
+    stuck = (~hs.done) & (n_td <= limit)
     result = jnp.where(stuck, Result.SOLVER_MAX_STEPS, hs.code).astype(jnp.int32)
     fell = fell | stuck
     idx = jnp.arange(n_steps)
     step_result = jnp.where(
         idx < steps_completed,
         Result.COMPLETED,
-        jnp.where(fell & (idx == jnp.minimum(steps_completed, n_steps - 1)), result,
+        jnp.where(fell & (idx == jnp.minimum(steps_completed, limit - 1)), result,
                   Result.NOT_RUN),
     ).astype(jnp.int32)
     return Simulation(
@@ -163,9 +169,25 @@ def _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps, advance_
     )
 
 
-@functools.partial(jax.jit, static_argnames=("opts", "n_steps"))
-def _simulate_jit(x0, phi_d0, params, setpoints, thresholds, opts, n_steps):
-    return _simulate(x0, phi_d0, params, setpoints, thresholds, opts, n_steps)
+@functools.partial(jax.jit, static_argnames=("opts", "capacity"))
+def _simulate_jit(x0, phi_d0, params, setpoints, thresholds, n_steps, opts, capacity):
+    return _simulate(x0, phi_d0, params, setpoints, thresholds, opts, capacity,
+                     limit=n_steps)
+
+
+def _capacity(n_steps: int) -> int:
+    """The records' size for a run of `n_steps`: 128, else the next power of two, so
+    that runs of up to 128 steps share one program (the loop stops at `n_steps`; the
+    unused records cost nothing measurable)."""
+    return max(128, 1 << (int(n_steps) - 1).bit_length())
+
+
+def _first_steps(sim: Simulation, n: int) -> Simulation:
+    """`sim` with its records cut to a run of `n` steps."""
+    cut = lambda ev, k: jax.tree_util.tree_map(lambda a: a[:k], ev)  # noqa: E731
+    return dataclasses.replace(sim, touchdown=cut(sim.touchdown, n + 1),
+                               liftoff=cut(sim.liftoff, n), apex=cut(sim.apex, n),
+                               step_result=sim.step_result[:n])
 
 
 def simulate(
@@ -199,8 +221,10 @@ def simulate(
         phi_d0 = default_phi_d(x0, params, setpoints)
     else:
         validate_state(jnp.reshape(jnp.asarray(phi_d0, jnp.float64), (1,)), "phi_d0", 1)
-    return _simulate_jit(x0, jnp.asarray(phi_d0, jnp.float64), params, setpoints,
-                         thresholds, opts, int(n_steps))
+    sim = _simulate_jit(x0, jnp.asarray(phi_d0, jnp.float64), params, setpoints,
+                        thresholds, jnp.asarray(n_steps, jnp.int32), opts,
+                        _capacity(n_steps))
+    return _first_steps(sim, int(n_steps))
 
 
 # --------------------------------------------------------------------------- dense
