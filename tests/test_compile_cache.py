@@ -172,6 +172,12 @@ opts = u.SolverOptions()
 if sys.argv[2] == "pickled":  # as an atlas worker gets them
     import pickle
     opts = pickle.loads(pickle.dumps(opts))
+import os, time  # both processes ask for the program at once
+open(os.path.join(sys.argv[1], sys.argv[2]), "w").close()
+t0 = time.time()
+while not all(os.path.exists(os.path.join(sys.argv[1], h)) for h in ("plain", "pickled")):
+    assert time.time() - t0 < 300
+    time.sleep(0.01)
 c = u.find_limit_cycle(u.Params(**STABLE_PARAMS), u.Setpoints(*STABLE_SETPOINT),
                        z0=STABLE_GUESS, posture=False, opts=opts)
 print(json.dumps({"z": c.z.tolist(), "rho": c.spectral_radius,
@@ -181,25 +187,27 @@ print(json.dumps({"z": c.z.tolist(), "rho": c.spectral_radius,
 
 def test_newton_program_loads_in_a_fresh_process_without_tracing(tmp_path):
     # the library's Newton program (`cycles._program`) goes through the program cache:
-    # a second process loads it whole (no tracing: the warm `ultmodel fixed-point`)
-    # and gets the same cycle. A loaded program that calls LAPACK (Newton's LU solve,
-    # the multipliers) crashed the process before its kernels were initialised. The
-    # second process's options came through pickle, as an atlas worker's do: their
-    # repr differs (equinox hides fields holding the default object), their key must
-    # not (it did: every worker compiled its own programs).
+    # of two processes that ask for it at once, one compiles it and the other waits
+    # (the file lock) and loads it whole (no tracing: the warm `ultmodel
+    # fixed-point`), and gets the same cycle (without the lock both compiled it). A
+    # loaded program that calls LAPACK (Newton's LU solve, the multipliers) crashed
+    # the process before its kernels were initialised. One process's options came
+    # through pickle, as an atlas worker's do: their repr differs (equinox hides
+    # fields holding the default object), their key must not (it did: every worker
+    # compiled its own programs).
     import json
     import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    run = [json.loads(subprocess.run(
-        [sys.executable, "-c", _NEWTON_RUN, str(tmp_path), how], env=env,
-        capture_output=True, text=True, check=True).stdout.splitlines()[-1])
-        for how in ("plain", "pickled")]
-    assert (run[0]["traces"], run[0]["loads"]) == (1, 0)
-    assert (run[1]["traces"], run[1]["loads"]) == (0, 1)
+    procs = [subprocess.Popen([sys.executable, "-c", _NEWTON_RUN, str(tmp_path), how],
+                              env=env, stdout=subprocess.PIPE, text=True)
+             for how in ("plain", "pickled")]
+    run = [json.loads(p.communicate(timeout=600)[0].splitlines()[-1]) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0]
+    assert sorted((r["traces"], r["loads"]) for r in run) == [(0, 1), (1, 0)]
     assert run[1]["z"] == run[0]["z"] and run[1]["rho"] == run[0]["rho"] < 1.0
-    assert len(os.listdir(tmp_path / "programs")) == 1
+    assert len([f for f in os.listdir(tmp_path / "programs") if f.endswith(".pkl")]) == 1
 
 
 def test_static_options_have_one_text_in_every_process():

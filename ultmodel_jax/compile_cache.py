@@ -9,6 +9,8 @@ Two caches share one directory, `cache_dir()`:
   (`jax.experimental.serialize_executable`): loading one skips tracing, lowering and
   compiling (the engine's pool program traces for about 13 s and lowers for 5 s on this
   project's 2-core machine, which the XLA cache alone cannot save).
+- `<dir>/locks`: one empty file per program of `programs`, locked by the process
+  that compiles it, so that processes that need it at once compile it once.
 
 The directory is `$ULTMODEL_CACHE_DIR`, else `$XDG_CACHE_HOME/ultmodel_jax`, else
 `~/.cache/ultmodel_jax`; `ULTMODEL_NO_CACHE=1` turns both caches off. The command line
@@ -25,6 +27,7 @@ executable can run its code.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import io
@@ -74,6 +77,7 @@ def configure(path: str | None | bool = True, xla: bool = True) -> str | None:
         try:
             os.makedirs(os.path.join(d, "xla"), exist_ok=True)
             os.makedirs(os.path.join(d, "programs"), exist_ok=True)
+            os.makedirs(os.path.join(d, "locks"), exist_ok=True)
         except OSError as e:
             raise ValueError(f"cache directory {d!r} cannot be created ({e.strerror}); "
                              f"give another with --cache-dir or {ENV_DIR}, or turn the "
@@ -186,9 +190,11 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     tracing, no compiling). A cache entry that does not load is compiled anew.
     `lower_lock`: a lock held while tracing and lowering, so that threads compiling one
     function for several devices trace it once (jit's trace cache serves the others).
-    With the cache on, threads that ask for one program (one key: on CPU, whatever the
-    device) wait for the first, which compiles and stores it, and load it: a sweep on
-    several CPU devices compiles once, not once per device. `disk=False`: this process
+    With the cache on, threads and processes that ask for one program (one key: on
+    CPU, whatever the device) wait for the first, which compiles and stores it, and
+    load it (a lock per thread and a file lock per key, `_file_lock`): a sweep on
+    several CPU devices compiles once, not once per device, and so do the worker
+    processes of an atlas or of a `--num-processes` sweep. `disk=False`: this process
     only (for a program whose static options have no stable text to key it by).
 
     An executable that JAX's persistent cache returned is not stored: serialized
@@ -213,8 +219,10 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
     # stores it, the others wait here and load it onto their devices
     with _KEY_LOCKS_LOCK:
         key_lock = _KEY_LOCKS.setdefault(key, threading.Lock())
-    with key_lock:
-        compiled = _try_load(path, device)  # stored meanwhile by another thread?
+    with key_lock, _file_lock(os.path.join(d, "locks", key + ".lock")):
+        # stored meanwhile by another thread, or by another process (which held the
+        # file lock while it compiled)?
+        compiled = _try_load(path, device)
         if compiled is not None:
             return compiled, True
         compiled = _compile(jitted, args, lower_lock, fresh=True)
@@ -234,6 +242,30 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
 
 _KEY_LOCKS: dict[str, threading.Lock] = {}
 _KEY_LOCKS_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _file_lock(path: str):
+    """An exclusive lock on the file `path` across processes (`fcntl.flock`: the
+    system releases it when its holder ends, however it ends), so that processes
+    that need one program at once compile it once: the first compiles and stores it,
+    the others wait and load it. Where no such lock can be had (no `fcntl`, a file
+    system without locks), no lock: each process compiles, as before."""
+    try:
+        import fcntl
+
+        f = open(path, "a")  # noqa: SIM115  (held until the lock is released)
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX)
+        except OSError:
+            pass
+        yield
+    finally:
+        f.close()  # (releases the lock)
 
 
 def _compile(jitted, args, lower_lock, fresh: bool):
