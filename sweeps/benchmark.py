@@ -125,6 +125,9 @@ def main(argv=None):
         "jit_s": d["jit_s"],
         "run_s": d["run_s"],
         "lane_efficiency": d["lane_efficiency"],
+        # the idle rest: cells waiting for the event path, and lanes without a cell
+        "waiting_fraction": d["waiting_fraction"],
+        "empty_fraction": 1.0 - d["lane_efficiency"] - d["waiting_fraction"],
         "programs_loaded": d["programs_loaded"],
         "programs_compiled": d["programs_compiled"],
         "survivor_fraction": survivors,

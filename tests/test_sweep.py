@@ -91,6 +91,12 @@ def test_default_sweep_tracks_the_scipy_reference_and_simulate(small):
     ds, stats = small
     assert ds.attrs["solver_solver"] == "Dopri8" == type(DEFAULT_OPTS.solver).__name__
     assert 0 < stats.lane_efficiency <= 1
+    # lanes that advanced, waited for the event path, or had no cell: the first two
+    # are counted, and cells do wait (an event crossed in 1-4 % of the lane-steps)
+    assert 0 < stats.waiting_lane_iterations
+    used = stats.busy_lane_iterations + stats.waiting_lane_iterations
+    assert used <= stats.lane_iterations
+    assert stats.as_dict()["waiting_fraction"] == stats.waiting_fraction < 1
     rp = RefParams(c=3800.0, xd_c_des=2.5, l0_des=0.05)
     worst = 0.0
     for i, j, x0 in _grid_starts(ds):

@@ -60,7 +60,8 @@ class SweepStats:
     run_s: float = 0.0  # wall time of the runs, after compilation
     cells: int = 0  # cells run here (not resumed)
     lane_iterations: int = 0
-    busy_lane_iterations: int = 0
+    busy_lane_iterations: int = 0  # lane-iterations that advanced a running cell
+    waiting_lane_iterations: int = 0  # lane-iterations a cell waited for the event path
     accepted_steps: int = 0
     hops: int = 0  # simulated hops: completed steps + the step each fall ended in
     cells_resumed: int = 0  # cells read back from an interrupted run's parts
@@ -74,9 +75,17 @@ class SweepStats:
     def lane_efficiency(self):
         return self.busy_lane_iterations / max(self.lane_iterations, 1)
 
+    @property
+    def waiting_fraction(self):
+        """The lane-iterations cells waited for the event path, of all; the rest of
+        the idle ones (`1 - lane_efficiency - waiting_fraction`) had no cell (the
+        queue had run dry: the end of a sweep, or of a chunk's cells)."""
+        return self.waiting_lane_iterations / max(self.lane_iterations, 1)
+
     def as_dict(self):
         d = dataclasses.asdict(self)
         d["lane_efficiency"] = self.lane_efficiency
+        d["waiting_fraction"] = self.waiting_fraction
         d["us_per_lane_hop"] = 1e6 * self.run_s / max(self.hops, 1)
         return d
 
@@ -212,9 +221,10 @@ class PoolRunner:
                                {f: getattr(fin.result, f)[:k] for f in RESULT_FIELDS})
                 with lock:
                     for f, v in zip(("lane_iterations", "busy_lane_iterations",
-                                     "accepted_steps"),
+                                     "waiting_lane_iterations", "accepted_steps"),
                                     (int(pool.stats.iterations) * self.lanes,
                                      int(pool.stats.busy_lane_iterations),
+                                     int(pool.stats.deferred),
                                      int(pool.stats.accepted_steps)), strict=True):
                         setattr(stats, f, getattr(stats, f) + v)
             except BaseException as e:  # reported to the caller's thread
