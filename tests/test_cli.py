@@ -94,6 +94,32 @@ def test_sweep_and_plot_sweep(tmp_path, capsys):
     png = tmp_path / "s.png"
     code, _, _ = run_cli(["plot-sweep", out, "--out", str(png), "--isel", "K=1"], capsys)
     assert code == 0 and png.stat().st_size > 10000
+    # several files side by side, each panel titled with its gains (the README's main
+    # job: the paper's map next to a tuned one)
+    import matplotlib.image
+    import matplotlib.pyplot as plt
+
+    from ultmodel_jax.presets import get
+    from ultmodel_jax.sweep_plot import gains_label, plot_sweeps
+
+    tuned = ds.copy()
+    tuned.attrs.update({f"param_{n}": v for n, v in get("tuned_5.0_0.087").gains.items()})
+    assert gains_label(ds) == "gains: Table I"  # (K, an axis, left out)
+    assert gains_label(tuned) == "gains: preset tuned_5.0_0.087"
+    other = ds.copy()
+    other.attrs["param_c"] = 3800.0
+    assert gains_label(other) == "gains: Table I but c = 3800"
+    fig = plot_sweeps([ds, tuned], {"K": 1})
+    titles = [a.get_title() for a in fig.axes if a.get_title()]
+    assert len(titles) == 2 and "gains: Table I\n" in titles[0]
+    assert "gains: preset tuned_5.0_0.087" in titles[1]
+    plt.close(fig)
+    out2, png2 = str(tmp_path / "tuned.nc"), tmp_path / "two.png"
+    tuned.to_netcdf(out2)
+    code, _, _ = run_cli(["plot-sweep", out, out2, "--out", str(png2), "--isel", "K=1"],
+                         capsys)
+    one, two = matplotlib.image.imread(png), matplotlib.image.imread(png2)
+    assert code == 0 and two.shape[1] == 2 * one.shape[1] and two.shape[0] == one.shape[0]
     code, _, err = run_cli(["sweep", "--xd-des", "5:4:3", "--out", out], capsys)
     assert code == 2 and "xd_c_des" in err
     code, _, err = run_cli(["sweep", "--rtol", "-1", "--out", out], capsys)
@@ -161,6 +187,20 @@ def test_plot_sweep_bad_files_are_clear_errors(tmp_path, content, words, capsys)
                            capsys)
     assert code == 2 and words in err and "Traceback" not in err
     assert "netcdf4" not in err.lower()
+
+
+def test_sweep_summary_says_which_programs_were_compiled_and_which_loaded():
+    # with several devices one compiles and the others load what it stored: the last
+    # line said only "programs loaded from the cache (2)" after a cold run
+    from ultmodel_jax.cli import _programs_text
+
+    assert _programs_text({"programs_compiled": 2, "programs_loaded": 2}) == (
+        "; programs: 2 compiled, 2 loaded from the cache")
+    assert _programs_text({"programs_compiled": 0, "programs_loaded": 4}) == (
+        "; programs: 4 loaded from the cache")
+    assert _programs_text({"programs_compiled": 2, "programs_loaded": 0}) == (
+        "; programs: 2 compiled")
+    assert _programs_text({"programs_compiled": 0, "programs_loaded": 0}) == ""
 
 
 def test_sweep_refuses_to_clobber_another_result(tmp_path, capsys):

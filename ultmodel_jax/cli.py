@@ -381,6 +381,15 @@ def sweep_solver_options(name: str, rtol: float, atol: float):
         raise CLIError(f"--{e}") from None
 
 
+
+def _programs_text(d: dict) -> str:
+    """'; programs: 2 compiled, 2 loaded from the cache' (what a sweep's devices did:
+    with several, one compiles and the others load what it stored)."""
+    parts = [f"{d[k]} {what}" for k, what in (("programs_compiled", "compiled"),
+                                              ("programs_loaded", "loaded from the cache"))
+             if d[k]]
+    return "; programs: " + ", ".join(parts) if parts else ""
+
 def cmd_sweep(args):
     from .sweep import steps_to_fall
 
@@ -439,8 +448,7 @@ def cmd_sweep(args):
               f"{d['us_per_lane_hop']:.0f} us per lane-hop, lane efficiency "
               f"{d['lane_efficiency']:.2f}, {d['devices']} device(s)"
               + (f", {d['cells_resumed']} cells resumed" if d["cells_resumed"] else "")
-              + (f"; programs loaded from the cache ({d['programs_loaded']})"
-                 if d["programs_loaded"] else ""))
+              + _programs_text(d))
     return 0
 
 
@@ -464,16 +472,16 @@ def _check_same_sweep(out, axes, p, s, t, args, state, opts, schedule=None):
 
 def cmd_plot_sweep(args):
     from .sweep import open_sweep
-    from .sweep_plot import plot_sweep
+    from .sweep_plot import plot_sweeps
 
     check_out(args.out, exts="image")
     try:
-        ds = open_sweep(args.file)
+        datasets = [open_sweep(f) for f in args.file]
         isel = {}
         for item in args.isel:
             name, i = item.split("=", 1)
             isel[name.strip()] = int(i)
-        fig = plot_sweep(ds, isel)
+        fig = plot_sweeps(datasets, isel)
     except ValueError as e:
         raise CLIError(str(e)) from None
     fig.savefig(args.out, dpi=args.dpi)
@@ -1180,8 +1188,10 @@ def build_parser() -> argparse.ArgumentParser:
     fg.add_argument("--json", action="store_true", help="print the report as JSON")
     fg.set_defaults(func=cmd_figures)
 
-    ps = sub.add_parser("plot-sweep", help="the paper's Fig. 'sweep' from a sweep file")
-    ps.add_argument("file")
+    ps = sub.add_parser("plot-sweep", help="the paper's Fig. 'sweep' from a sweep file "
+                                           "(several files: side by side)")
+    ps.add_argument("file", nargs="+", help="sweep file(s) (netCDF); several are drawn "
+                                            "side by side, each titled with its gains")
     ps.add_argument("--out", required=True)
     ps.add_argument("--isel", action="append", default=[], metavar="AXIS=INDEX",
                     help="index of an extra axis to show (default 0)")

@@ -26,6 +26,46 @@ PAPER_POINTS = {"diamond": (5.0, 0.087, "D", "tab:green"),
 def plot_sweep(ds, isel: dict | None = None):
     """Figure of `ds.steps_to_fall` over its first two axes (others fixed by `isel`,
     default index 0). Cells that survive all N steps are highlighted."""
+    return plot_sweeps([ds], isel)
+
+
+def plot_sweeps(datasets, isel: dict | None = None):
+    """`plot_sweep` of each sweep in `datasets`, side by side in one figure (e.g. the
+    paper's gains and tuned ones over the same grid), each panel titled with its gains
+    (`gains_label`)."""
+    datasets = list(datasets)
+    if not datasets:
+        raise ValueError("plot_sweeps needs at least one sweep")
+    fig, axes = plt.subplots(1, len(datasets), figsize=(7 * len(datasets), 5.8),
+                             squeeze=False)
+    for ds, ax in zip(datasets, axes[0], strict=True):
+        _panel(fig, ax, ds, isel)
+    fig.tight_layout()
+    return fig
+
+
+def gains_label(ds) -> str:
+    """The controller gains of a sweep file, in words: the preset whose gains they are
+    (`Table I` for `paper`), else the values that differ from Table I; gains that are
+    axes of the sweep are left out. '' where the file records no parameters."""
+    from .presets import PRESETS
+
+    names = list(PRESETS["paper"].gains)
+    axes = set(ds.steps_to_fall.dims)
+    fixed = [n for n in names if n not in axes]
+    if not all(f"param_{n}" in ds.attrs for n in fixed):
+        return ""
+    vals = {n: float(ds.attrs[f"param_{n}"]) for n in fixed}
+    for name, pr in PRESETS.items():
+        if all(np.isclose(vals[n], pr.gains[n], rtol=1e-12, atol=1e-15) for n in fixed):
+            return ("gains: Table I" if name == "paper" else f"gains: preset {name}")
+    table = PRESETS["paper"].gains
+    diff = [f"{n} = {vals[n]:.4g}" for n in fixed
+            if not np.isclose(vals[n], table[n], rtol=1e-12, atol=1e-15)]
+    return "gains: Table I but " + ", ".join(diff)
+
+
+def _panel(fig, ax, ds, isel):
     sf = ds.steps_to_fall
     isel = dict(isel or {})
     for d in sf.dims[2:]:
@@ -41,7 +81,6 @@ def plot_sweep(ds, isel: dict | None = None):
     x = ds[xname].values if xname in ds else np.zeros(1)
     y = ds[yname].values if yname in ds else np.zeros(1)
     v = sl.values.T.astype(float)
-    fig, ax = plt.subplots(figsize=(7, 5.6))
 
     def edges(a):
         if len(a) == 1:
@@ -83,11 +122,11 @@ def plot_sweep(ds, isel: dict | None = None):
     ax.set_ylabel(axis_label(ds, yname))
     n_surv = int((sf.values >= n_steps).sum())
     fixed = ", ".join(f"{k} = {float(ds[k][i]):g}" for k, i in isel.items())
+    gains = gains_label(ds)
     ax.set_title(f"ULT-model steps to fall (N = {n_steps}, start {ds.attrs['start']})\n"
-                 f"{n_surv} of {sf.size} cells survive{'; ' + fixed if fixed else ''}",
+                 + (gains + "\n" if gains else "")
+                 + f"{n_surv} of {sf.size} cells survive{'; ' + fixed if fixed else ''}",
                  fontsize=9)
-    fig.tight_layout()
-    return fig
 
 
 def axis_label(ds, name: str) -> str:
