@@ -11,8 +11,10 @@ equal).
 Batch independence: a cell alone, in batches with other lane counts and chunk sizes,
 or on two devices gives exactly the same steps to fall and result code, and states
 equal to 1e-10 (measured up to 8.4e-12 after 20 steps: last bits that depend on which lane
-of the vectorised program a cell runs in). The same sweep run again, resumed, or split
-over processes (same chunking) gives a byte-identical file.
+of the vectorised program a cell runs in; between lane counts that are multiples of 8 the
+bits were measured equal, and a pool that drains into fewer lanes gives the same bits,
+tested). The same sweep run again, resumed, or split over processes (same chunking)
+gives a byte-identical file.
 """
 
 import os
@@ -412,3 +414,33 @@ def test_interrupted_cli_sweep_resumes_to_an_identical_file(tmp_path, sig):
     assert 0 < info["stats"]["cells_resumed"] < 225
     with open(ref, "rb") as f1, open(out, "rb") as f2:
         assert f1.read() == f2.read()
+
+
+def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
+    # once the queue is empty and the runs in flight fit, a device's pool moves them
+    # into fewer lanes (another program): the same bits, and fewer idle lane-steps
+    from ultmodel_jax import runner
+
+    monkeypatch.setattr(runner, "ITERATIONS_PER_CALL", 64)  # the host looks often
+    monkeypatch.setattr(runner, "DRAIN_DIVISOR", 2)  # 64 lanes drain into 32
+    axes = {"xd_c_des": "3.6:6:7", "l0_des": "0.06:0.1:5"}  # 35 cells
+    p = u.Params.preset("tuned_5.0_0.087")
+    for name in ("DRAIN_AFTER_S", "DRAIN_READY_S"):  # never
+        monkeypatch.setattr(runner, name, float("inf"))
+    plain, st0 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
+    for name in ("DRAIN_AFTER_S", "DRAIN_READY_S"):  # at once
+        monkeypatch.setattr(runner, name, 0.0)
+    shrunk, st1 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
+    sf = plain.steps_to_fall.values
+    assert (sf == 30).any() and (sf < 30).any()  # a drain: some run on, most fell
+    assert st0.shrinks == 0 and st1.shrinks == 1
+    assert st1.programs_compiled == 1 and st1.drain_jit_s > 0  # (the 32-lane program)
+    _identical(plain, shrunk)
+    assert st1.busy_lane_iterations == st0.busy_lane_iterations
+    assert st1.lane_iterations < st0.lane_iterations
+    assert st1.lane_efficiency > st0.lane_efficiency
+    # and the 32-lane program, now stored, is at hand: the next drain need not wait
+    monkeypatch.setattr(runner, "DRAIN_AFTER_S", float("inf"))
+    again, st2 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
+    assert st2.shrinks == 1 and st2.programs_compiled == 0
+    _identical(plain, again)

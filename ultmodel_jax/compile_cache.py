@@ -240,6 +240,15 @@ def compile_program(name: str, jitted, args: tuple, device, extra=None, lower_lo
         return compiled, False
 
 
+def stored(name: str, args: tuple, device, extra=None) -> bool:
+    """Whether the program cache holds this program (`compile_program`'s key; `args`
+    may be shapes, `jax.ShapeDtypeStruct`s): `compile_program` would load it rather
+    than compile it (unless the entry is stale)."""
+    d = current_dir()
+    return d is not None and os.path.exists(
+        os.path.join(d, "programs", _key(name, args, device, extra) + ".pkl"))
+
+
 _KEY_LOCKS: dict[str, threading.Lock] = {}
 _KEY_LOCKS_LOCK = threading.Lock()
 

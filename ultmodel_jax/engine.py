@@ -447,6 +447,15 @@ class Pool(eqx.Module):
     stats: PoolStats
 
 
+def lane_layout(cells: Cells, n_lanes: int, opts: SolverOptions) -> _Packed:
+    """The packed layout of a pool's lanes (`Pool.packed`), for cells shaped like
+    `cells`: `lane_layout(...).unpack(pool.packed)` gives the lanes (e.g. `.cell`, the
+    cell each lane runs, -1 when idle)."""
+    lanes = jax.eval_shape(lambda c: jax.vmap(lambda i: _init_lane(c, i, opts))(
+        jnp.arange(n_lanes, dtype=jnp.int32)), cells)
+    return _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
+
+
 def _layouts(cells: Cells, n_lanes: int, opts: SolverOptions):
     lanes = jax.eval_shape(lambda c: jax.vmap(lambda i: _init_lane(c, i, opts))(
         jnp.arange(n_lanes, dtype=jnp.int32)), cells)

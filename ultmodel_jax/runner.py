@@ -68,6 +68,9 @@ class SweepStats:
     saves: int = 0  # progress files written
     programs_loaded: int = 0  # engine programs loaded from the program cache
     programs_compiled: int = 0  # engine programs traced and compiled
+    shrinks: int = 0  # device pools that drained and moved into fewer lanes
+    drain_jit_s: float = 0.0  # getting the drained pools' program (most of any device;
+    # not in run_s)
     devices: int = 1
     processes: int = 1
 
@@ -96,6 +99,22 @@ _PROGRAMS_LOCK = threading.Lock()
 RESULT_FIELDS = ("steps", "result", "apex_x", "apex_phi_d", "t_end")
 DEFAULT_LANES = 512  # lanes per device
 ITERATIONS_PER_CALL = 2048  # solver iterations per call of the compiled pool step
+DRAIN_DIVISOR = 8  # a drained pool moves into lanes // 8 lanes (64 of the default 512)
+DRAIN_AFTER_S = 2.0  # s a device's pool has drained (queue empty) before it shrinks,
+DRAIN_READY_S = 1.0  # or this long where the smaller pool's program is at hand (this
+# process, the program cache). Compiling that program costs about as much as the
+# pool's own (once per machine), loading it about a second: a short drain would pay
+# neither back (the default sweep's drains in well under a second).
+DRAIN_ITERATIONS = 256  # solver iterations per call while a pool drains, before it shrinks
+
+
+def drain_lanes(lanes: int) -> int | None:
+    """The lane count a drained pool of `lanes` lanes moves into, or None (no shrink:
+    fewer than 64 lanes, or not a multiple of 8, the width at which a run's bits were
+    measured not to depend on the lane count)."""
+    if lanes < 8 * DRAIN_DIVISOR or lanes % (8 * DRAIN_DIVISOR):
+        return None
+    return lanes // DRAIN_DIVISOR
 
 
 class PoolRunner:
@@ -108,14 +127,19 @@ class PoolRunner:
     programs (and, with JAX's persistent cache on, loads them from disk). Each device
     is driven by a host thread: it tops its queue up from the pending cells, runs up to
     `iterations` solver iterations per call, and reports the runs that finished; the
-    lanes never drain between queues, only at the end of all the work. (A `shard_map`
+    lanes never drain between queues, only at the end of all the work. There, once the
+    queue is empty and a device's runs in flight fit into `drain_lanes(lanes)` lanes
+    (an eighth), they move into a pool of that size, after `DRAIN_AFTER_S` of
+    draining (`DRAIN_READY_S` where its program is in the program cache): the last
+    long runs no longer pay for a pool of idle lanes (a run's bits do not depend on
+    the lane count, a multiple of 8 here; `stats.shrinks`). (A `shard_map`
     over the devices would be the one-program way, but optimistix's root finder does
     not trace under it in this JAX version.) A cell's result does not depend on its
     lane, device or call: its bits are the same in any schedule (tests)."""
 
     def __init__(self, opts: SolverOptions, lanes: int = DEFAULT_LANES,
                  queue: int | None = None, devices=None,
-                 iterations: int = ITERATIONS_PER_CALL):
+                 iterations: int | None = None):
         if not (isinstance(lanes, (int, np.integer)) and lanes >= 2):
             raise ValueError(f"lanes must be an int >= 2, got {lanes!r}")
         self.opts = opts
@@ -123,7 +147,7 @@ class PoolRunner:
         self.nd = len(self.devices)
         self.lanes = int(lanes)
         self.queue = self.lanes if queue is None else int(queue)
-        self.iterations = int(iterations)
+        self.iterations = ITERATIONS_PER_CALL if iterations is None else int(iterations)
 
         def init(c):
             TRACES["pool_init"] += 1
@@ -160,6 +184,52 @@ class PoolRunner:
                 stats.programs_compiled += 2 - l1 - l2
         return init, adv
 
+    def _drain_key(self, q, dev, small):
+        return ("drain", small, self.queue, self.opts, dev.id,
+                str(jax.tree_util.tree_structure(q)))
+
+    def _drain_extra(self, small):
+        return {"lanes": small, "queue": self.queue, "opts": repr(self.opts.describe())}
+
+    def _drain_ready(self, pool, q, n, it, dev, small) -> bool:
+        """Whether the program of a pool of `small` lanes is at hand without compiling:
+        in this process, or in the program cache."""
+        with _PROGRAMS_LOCK:
+            if self._drain_key(q, dev, small) in _PROGRAMS:
+                return True
+        shapes = engine.Pool(
+            {g: jax.ShapeDtypeStruct((m.shape[0], small), m.dtype)
+             for g, m in pool.packed.items()},
+            jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype),
+                                   pool.stats))
+        return compile_cache.stored("pool_advance", (shapes, q, n, it), dev,
+                                    self._drain_extra(small))
+
+    def _shrink(self, pool, q, n, it, dev, stats, small):
+        """`(pool, advance)`: the runs in flight of `pool` (at most `small`) moved into
+        a pool of `small` lanes (in lane order, then idle lanes), and its compiled
+        advance program (from this process, the program cache, or compiled)."""
+        layout = engine.lane_layout(q.cells, self.lanes, self.opts)
+        cell = np.asarray(layout.unpack(pool.packed).cell)
+        order = np.argsort(cell < 0, kind="stable")[:small]
+        if np.sum(cell >= 0) > small:
+            raise AssertionError("a pool shrinks only when its runs fit")
+        packed = {g: jax.device_put(np.asarray(m)[:, order], dev)
+                  for g, m in pool.packed.items()}
+        pool = engine.Pool(packed, pool.stats)
+        key = self._drain_key(q, dev, small)
+        with _PROGRAMS_LOCK:
+            adv = _PROGRAMS.get(key)
+        if adv is None:
+            adv, loaded = compile_cache.compile_program(
+                "pool_advance", self._advance, (pool, q, n, it), dev,
+                self._drain_extra(small), self._lower_lock)
+            with _PROGRAMS_LOCK:
+                _PROGRAMS[key] = adv
+                stats.programs_loaded += loaded
+                stats.programs_compiled += 1 - loaded
+        return pool, adv
+
     def run(self, build, ids: np.ndarray, n_steps: int, report, stop, stats: SweepStats,
             on_compiled=None):
         """Run the cells `ids` (`build(ids)` gives their `Cells`, any length) for
@@ -193,12 +263,16 @@ class PoolRunner:
                 q = jax.device_put(build_queue([]), dev)
                 n = jax.device_put(jnp.asarray(n_steps, jnp.int32), dev)
                 it = jax.device_put(jnp.asarray(self.iterations, jnp.int32), dev)
+                it_dry = jax.device_put(jnp.asarray(min(self.iterations, DRAIN_ITERATIONS),
+                                                    jnp.int32), dev)
                 init, adv = self.programs(q, n, it, dev, stats)
                 pool = init(q.cells)
                 with lock:
                     stats.jit_s = max(stats.jit_s, time.perf_counter() - t)
                 compiled.wait()
                 local, in_flight = [], 0
+                lanes, lane_its, its0 = self.lanes, 0, 0  # (lane-iterations so far)
+                small, dry_since = drain_lanes(self.lanes), None
                 while not stop.is_set():
                     with lock:
                         while len(local) < Q:
@@ -209,9 +283,31 @@ class PoolRunner:
                         more = any(pending)
                     if not local and in_flight == 0:
                         break
+                    if not local and not more and small is not None:
+                        # the queue is empty: the pool drains. Once it has drained
+                        # for DRAIN_AFTER_S and its runs fit, they move into a pool
+                        # of `small` lanes (a run's bits do not depend on it)
+                        if dry_since is None:
+                            dry_since = time.perf_counter()
+                            wait = (DRAIN_READY_S
+                                    if self._drain_ready(pool, q, n, it, dev, small)
+                                    else DRAIN_AFTER_S)
+                        if (in_flight <= small
+                                and time.perf_counter() - dry_since >= wait):
+                            t0 = time.perf_counter()
+                            pool, adv = self._shrink(pool, q, n, it, dev, stats, small)
+                            with lock:
+                                stats.drain_jit_s = max(stats.drain_jit_s,
+                                                        time.perf_counter() - t0)
+                            lane_its += (int(pool.stats.iterations) - its0) * lanes
+                            lanes, its0, small = small, int(pool.stats.iterations), None
+                            with lock:
+                                stats.shrinks += 1
                     q = build_queue(local)
                     q = eqx.tree_at(lambda a: a.more, q, jnp.asarray(more))
-                    pool, fin = adv(pool, jax.device_put(q, dev), n, it)
+                    # (shorter calls while the pool drains, so that it shrinks soon)
+                    its = it if dry_since is None or small is None else it_dry
+                    pool, fin = adv(pool, jax.device_put(q, dev), n, its)
                     fin = jax.tree_util.tree_map(np.asarray, fin)
                     local = local[int(fin.taken):]
                     in_flight = int(fin.in_flight)
@@ -222,7 +318,8 @@ class PoolRunner:
                 with lock:
                     for f, v in zip(("lane_iterations", "busy_lane_iterations",
                                      "waiting_lane_iterations", "accepted_steps"),
-                                    (int(pool.stats.iterations) * self.lanes,
+                                    (lane_its + (int(pool.stats.iterations) - its0)
+                                     * lanes,
                                      int(pool.stats.busy_lane_iterations),
                                      int(pool.stats.deferred),
                                      int(pool.stats.accepted_steps)), strict=True):

@@ -248,14 +248,15 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
 
     t = time.perf_counter()
     runner.drive(build, np.arange(n_cells), n_steps, report, stats, tick=tick)
-    stats.run_s = time.perf_counter() - t - stats.jit_s
+    stats.run_s = time.perf_counter() - t - stats.jit_s - stats.drain_jit_s
     if bar is not None:
         bar.close()
     shape = (int(n_samples), n_starts)
     return Screen(box=box, values=values, start_speeds=tuple(fr * xd),
                   steps=steps.reshape(shape), result=result.reshape(shape),
                   apex_x=apex_x.reshape(shape + (10,)), apex_phi_d=apex_phi.reshape(shape),
-                  n_steps=int(n_steps), seconds=stats.jit_s + stats.run_s,
+                  n_steps=int(n_steps),
+                  seconds=stats.jit_s + stats.run_s + stats.drain_jit_s,
                   jit_s=stats.jit_s)
 
 

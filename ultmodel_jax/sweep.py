@@ -414,7 +414,7 @@ def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0,
 
     t = time.perf_counter()
     runner.drive(build, np.arange(n), int(n_steps), report, stats)
-    stats.run_s = time.perf_counter() - t - stats.jit_s
+    stats.run_s = time.perf_counter() - t - stats.jit_s - stats.drain_jit_s
     stats.cells = n
     stats.hops = int(out["steps"].sum() + (out["result"] != Result.COMPLETED).sum())
     return out, stats
@@ -553,7 +553,7 @@ def steps_to_fall(
         holder[0].update(prog.new)
         holder[0].close()
     if t_run[0] is not None:
-        stats.run_s = time.perf_counter() - t_run[0]
+        stats.run_s = time.perf_counter() - t_run[0] - stats.drain_jit_s
     ran = np.zeros(spec.n_cells, bool)
     ran[todo] = True
     r = prog.results
