@@ -381,7 +381,6 @@ def sweep_solver_options(name: str, rtol: float, atol: float):
         raise CLIError(f"--{e}") from None
 
 
-
 def _programs_text(d: dict) -> str:
     """'; programs: 2 compiled, 2 loaded from the cache' (what a sweep's devices did:
     with several, one compiles and the others load what it stored)."""
@@ -389,6 +388,7 @@ def _programs_text(d: dict) -> str:
                                               ("programs_loaded", "loaded from the cache"))
              if d[k]]
     return "; programs: " + ", ".join(parts) if parts else ""
+
 
 def cmd_sweep(args):
     from .sweep import steps_to_fall

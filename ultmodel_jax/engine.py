@@ -447,18 +447,21 @@ class Pool(eqx.Module):
     stats: PoolStats
 
 
+def _lane_shapes(cells: Cells, n_lanes: int, opts: SolverOptions):
+    return jax.eval_shape(lambda c: jax.vmap(lambda i: _init_lane(c, i, opts))(
+        jnp.arange(n_lanes, dtype=jnp.int32)), cells)
+
+
 def lane_layout(cells: Cells, n_lanes: int, opts: SolverOptions) -> _Packed:
     """The packed layout of a pool's lanes (`Pool.packed`), for cells shaped like
     `cells`: `lane_layout(...).unpack(pool.packed)` gives the lanes (e.g. `.cell`, the
     cell each lane runs, -1 when idle)."""
-    lanes = jax.eval_shape(lambda c: jax.vmap(lambda i: _init_lane(c, i, opts))(
-        jnp.arange(n_lanes, dtype=jnp.int32)), cells)
-    return _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
+    return _Packed(_lane_shapes(cells, n_lanes, opts),
+                   lambda path: path.split("[")[0] in _MOVING)
 
 
 def _layouts(cells: Cells, n_lanes: int, opts: SolverOptions):
-    lanes = jax.eval_shape(lambda c: jax.vmap(lambda i: _init_lane(c, i, opts))(
-        jnp.arange(n_lanes, dtype=jnp.int32)), cells)
+    lanes = _lane_shapes(cells, n_lanes, opts)
     lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
     st_layout = _Packed(jax.eval_shape(
         lambda L: _soa_step(lane_layout.unpack_soa(lane_layout.pack(L)), opts)[0], lanes),

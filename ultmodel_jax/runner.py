@@ -299,10 +299,9 @@ class PoolRunner:
                             with lock:
                                 stats.drain_jit_s = max(stats.drain_jit_s,
                                                         time.perf_counter() - t0)
+                                stats.shrinks += 1
                             lane_its += (int(pool.stats.iterations) - its0) * lanes
                             lanes, its0, small = small, int(pool.stats.iterations), None
-                            with lock:
-                                stats.shrinks += 1
                     q = build_queue(local)
                     q = eqx.tree_at(lambda a: a.more, q, jnp.asarray(more))
                     # (shorter calls while the pool drains, so that it shrinks soon)
