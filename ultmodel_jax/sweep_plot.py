@@ -56,13 +56,16 @@ def gains_label(ds) -> str:
     if not all(f"param_{n}" in ds.attrs for n in fixed):
         return ""
     vals = {n: float(ds.attrs[f"param_{n}"]) for n in fixed}
+
+    def differ(gains):  # the fixed gains whose values are not `gains`'s
+        return [n for n in fixed if not np.isclose(vals[n], gains[n], rtol=1e-12,
+                                                   atol=1e-15)]
+
     for name, pr in PRESETS.items():
-        if all(np.isclose(vals[n], pr.gains[n], rtol=1e-12, atol=1e-15) for n in fixed):
+        if not differ(pr.gains):
             return ("gains: Table I" if name == "paper" else f"gains: preset {name}")
-    table = PRESETS["paper"].gains
-    diff = [f"{n} = {vals[n]:.4g}" for n in fixed
-            if not np.isclose(vals[n], table[n], rtol=1e-12, atol=1e-15)]
-    return "gains: Table I but " + ", ".join(diff)
+    return "gains: Table I but " + ", ".join(
+        f"{n} = {vals[n]:.4g}" for n in differ(PRESETS["paper"].gains))
 
 
 def _panel(fig, ax, ds, isel):
