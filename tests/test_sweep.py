@@ -11,9 +11,9 @@ equal).
 Batch independence: a cell alone, in batches with other lane counts and chunk sizes,
 or on two devices gives exactly the same steps to fall and result code, and states
 equal to 1e-10 (measured up to 8.4e-12 after 20 steps: last bits that depend on which lane
-of the vectorised program a cell runs in; between lane counts that are multiples of 8 the
-bits were measured equal, and a pool that drains into fewer lanes gives the same bits,
-tested). The same sweep run again, resumed, or split over processes (same chunking)
+of the vectorised program a cell runs in; from 16 lanes up the bits were measured equal,
+the event path handling at least 16 lanes at once, and a pool that drains into fewer
+lanes gives the same bits, tested). The same sweep run again, resumed, or split over processes (same chunking)
 gives a byte-identical file.
 """
 

@@ -494,6 +494,9 @@ def pool_advance(pool: Pool, queue: Queue, n_steps, max_iterations, opts: Solver
                          event_batch)
 
 
+MIN_EVENT_SLOTS = 16  # (see `default_event_slots`)
+
+
 def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
                         event_batch=None) -> tuple[int, int]:
     """`(event_slots, event_batch)` for `n_lanes` lanes, defaults filled in.
@@ -501,12 +504,18 @@ def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
     A high-order solver takes longer steps, so more lanes cross an event per
     iteration: with `Dopri8` (14 stages) the slots default to a quarter of the lanes
     and the batch to half the slots; with `Tsit5`-sized tableaus (7 stages) to
-    `n_lanes // 32` (at least 8) and three quarters. Measured on the benchmark's basin
-    map (2048 cells, 512 lanes, one CPU device): Dopri8 258-269 us per lane-hop with
-    128 or 256 slots, 292 with 64, 439 with 16; Tsit5 587 with 16 slots, 700 with 64."""
+    `n_lanes // 32` and three quarters. Measured on the benchmark's basin map (2048
+    cells, 512 lanes, one CPU device): Dopri8 258-269 us per lane-hop with 128 or 256
+    slots, 292 with 64, 439 with 16; Tsit5 587 with 16 slots, 700 with 64.
+
+    The slots are at least `MIN_EVENT_SLOTS` (16), so that a run's bits do not depend
+    on the lane count (from 16 lanes up): on an AVX-512 CPU, 8 or 12 slots took other
+    last bits than 16 to 128 (the event path's code differs when it handles fewer than
+    16 lanes at once), and so did a pool of 8 lanes (measured on a 35-cell sweep of 30
+    steps; with 16 slots 16, 32, 64 and 512 lanes gave the same bits)."""
     high = rk.tableau(opts.solver).stages > 7
     if event_slots is None:
-        event_slots = max(8, n_lanes // (4 if high else 32))
+        event_slots = max(MIN_EVENT_SLOTS, n_lanes // (4 if high else 32))
     e = max(1, min(n_lanes, int(event_slots)))
     if event_batch is None:
         event_batch = e // 2 if high else (3 * e) // 4
