@@ -13,8 +13,8 @@ or on two devices gives exactly the same steps to fall and result code, and stat
 equal to 1e-10 (measured up to 8.4e-12 after 20 steps: last bits that depend on which lane
 of the vectorised program a cell runs in; from 16 lanes up the bits were measured equal,
 the event path handling at least 16 lanes at once, and a pool that drains into fewer
-lanes gives the same bits, tested). The same sweep run again, resumed, or split over processes (same chunking)
-gives a byte-identical file.
+lanes gives the same bits, tested). The same sweep run again, resumed, or split over
+processes (same chunking) gives a byte-identical file.
 """
 
 import os
