@@ -374,6 +374,15 @@ def test_scheduled_run_at_a_fixed_node_is_the_plain_run_and_a_ramp_survives(smal
                      phi_d0=phi)
     np.testing.assert_allclose(np.asarray(sim.touchdown.state),
                                np.asarray(plain.touchdown.state), rtol=0, atol=1e-12)
+    # a run of another length shares the program: its steps are the longer run's first
+    from ultmodel_jax import schedule
+
+    n = schedule.TRACES["simulate_scheduled"]
+    short, _ = simulate_scheduled(x0, Params(), sch, sp[:4], phi_d0=phi)
+    assert schedule.TRACES["simulate_scheduled"] == n
+    assert int(short.steps_completed) == 3 and short.touchdown.state.shape == (4, 10)
+    np.testing.assert_array_equal(np.asarray(short.touchdown.state),
+                                  np.asarray(sim.touchdown.state)[:4])
     up_down = np.stack([np.r_[np.linspace(4.8, 5.0, 4), np.linspace(5.0, 4.8, 4)[1:]],
                         np.full(7, 0.087)], 1)
     sim, gains = simulate_scheduled(x0, Params(), sch, up_down, phi_d0=phi)

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import controller as ctl
 from .params import Params, Setpoints, Thresholds, validate, validate_state
+from .simulation import _capacity, _first_steps, _simulate
 from .solver import SolverOptions
 
 GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
@@ -156,10 +157,18 @@ def _with(params: Params, g, sp):
     return params, Setpoints(xd_c_des=sp[0], l0_des=sp[1])
 
 
-@functools.partial(jax.jit, static_argnames=("opts", "n_steps"))
-def _simulate_scheduled(x0, phi_d0, params, gains, setpts, thresholds, opts, n_steps):
+TRACES = {"simulate_scheduled": 0}  # traces of the scheduled run's program (tests)
+
+
+@functools.partial(jax.jit, static_argnames=("opts", "capacity"))
+def _simulate_scheduled(x0, phi_d0, params, gains, setpts, thresholds, n_steps, opts,
+                        capacity):
+    """The scheduled run of `n_steps` (an integer array) steps, `gains` and `setpts`
+    padded to `capacity + 1` entries (the last entry repeated), so that runs of up to
+    `capacity` steps share one program, as `simulation.simulate`'s do."""
     from .hybrid import KIND_TOUCHDOWN, advance
-    from .simulation import _simulate
+
+    TRACES["simulate_scheduled"] += 1
 
     def step_models(k):
         k = jnp.clip(k, 0, gains.shape[0] - 1)
@@ -176,7 +185,8 @@ def _simulate_scheduled(x0, phi_d0, params, gains, setpts, thresholds, opts, n_s
         return eqx.tree_at(lambda h: h.phi_d, new, phi), kind
 
     p0, s0 = step_models(0)
-    return _simulate(x0, phi_d0, p0, s0, thresholds, opts, n_steps, advance_k=advance_k)
+    return _simulate(x0, phi_d0, p0, s0, thresholds, opts, capacity, advance_k=advance_k,
+                     limit=n_steps)
 
 
 def simulate_scheduled(x0, params: Params, schedule: GainSchedule, setpoints,
@@ -199,10 +209,14 @@ def simulate_scheduled(x0, params: Params, schedule: GainSchedule, setpoints,
     x0 = jnp.asarray(x0, jnp.float64)
     if phi_d0 is None:
         phi_d0 = ctl.angle_of_attack(x0[5], p0, s0)
+    n = int(sp.shape[0] - 1)
+    cap = _capacity(n)
+    pad = ((0, cap + 1 - sp.shape[0]), (0, 0))  # (the last entry, repeated)
     sim = _simulate_scheduled(x0, jnp.asarray(phi_d0, jnp.float64), params,
-                              jnp.asarray(g), jnp.asarray(sp), thresholds, opts,
-                              int(sp.shape[0] - 1))
-    return sim, g
+                              jnp.asarray(np.pad(g, pad, mode="edge")),
+                              jnp.asarray(np.pad(sp, pad, mode="edge")), thresholds,
+                              jnp.asarray(n, jnp.int32), opts, cap)
+    return _first_steps(sim, n), g
 
 
 __all__ = ["GAINS", "GainSchedule", "ramp", "simulate_scheduled"]
