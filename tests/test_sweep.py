@@ -416,6 +416,18 @@ def test_interrupted_cli_sweep_resumes_to_an_identical_file(tmp_path, sig):
         assert f1.read() == f2.read()
 
 
+def test_a_pool_drains_only_into_lane_counts_whose_bits_match():
+    # from 16 lanes up (at least 16 event slots) a run's bits do not depend on the
+    # lane count; a pool never drains below that
+    from ultmodel_jax import engine, runner
+
+    assert engine.default_event_slots(16, DEFAULT_OPTS)[0] == engine.MIN_EVENT_SLOTS == 16
+    assert engine.default_event_slots(512, DEFAULT_OPTS)[0] == 128
+    assert runner.drain_lanes(512) == 64 and runner.drain_lanes(128) == 16
+    for lanes in (64, 96, 100, 8):  # 8 lanes (fewer than 16), or not a multiple of 64
+        assert runner.drain_lanes(lanes) is None
+
+
 def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     # once the queue is empty and the runs in flight fit, a device's pool moves them
     # into fewer lanes (another program): the same bits, and fewer idle lane-steps

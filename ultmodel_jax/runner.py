@@ -110,11 +110,13 @@ DRAIN_ITERATIONS = 256  # solver iterations per call while a pool drains, before
 
 def drain_lanes(lanes: int) -> int | None:
     """The lane count a drained pool of `lanes` lanes moves into, or None (no shrink:
-    fewer than 64 lanes, or not a multiple of 8, the width at which a run's bits were
-    measured not to depend on the lane count)."""
-    if lanes < 8 * DRAIN_DIVISOR or lanes % (8 * DRAIN_DIVISOR):
+    that would be fewer than `engine.MIN_EVENT_SLOTS` (16) lanes, or `lanes` is not a
+    multiple of 8 times the divisor; from 16 lanes up a run's bits were measured not to
+    depend on the lane count, see `engine.default_event_slots`)."""
+    small = lanes // DRAIN_DIVISOR
+    if small < engine.MIN_EVENT_SLOTS or lanes % (8 * DRAIN_DIVISOR):
         return None
-    return lanes // DRAIN_DIVISOR
+    return small
 
 
 class PoolRunner:
@@ -132,7 +134,7 @@ class PoolRunner:
     (an eighth), they move into a pool of that size, after `DRAIN_AFTER_S` of
     draining (`DRAIN_READY_S` where its program is in the program cache): the last
     long runs no longer pay for a pool of idle lanes (a run's bits do not depend on
-    the lane count, a multiple of 8 here; `stats.shrinks`). (A `shard_map`
+    the lane count from 16 lanes up; `stats.shrinks`). (A `shard_map`
     over the devices would be the one-program way, but optimistix's root finder does
     not trace under it in this JAX version.) A cell's result does not depend on its
     lane, device or call: its bits are the same in any schedule (tests)."""
