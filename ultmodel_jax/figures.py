@@ -120,12 +120,20 @@ def fig_sweep(out, settings, params=None, setpoints=None, state=None, phi_d0=Non
                        colors="k", linewidths=2)
             ax.contour(xs, ls, found.astype(float), levels=[0.5], colors="0.4",
                        linestyles=":", linewidths=1.2)
-        ax.plot([], [], "k-", lw=2, label="continued cycle: max |lambda| = 1")
-        ax.plot([], [], ":", color="0.4", label="extent of the continued family")
         st = found & (R < 1)
         gx, gy = np.meshgrid(xs, ls)
-        ax.plot(gx[st], gy[st], "k.", ms=4, label="stable cycle (continuation)")
-        ax.legend(loc="upper left", fontsize=7)
+        extra = [ax.plot([], [], "k-", lw=2, label="continued cycle: max |lambda| = 1")[0],
+                 ax.plot([], [], ":", color="0.4",
+                         label="extent of the continued family")[0],
+                 ax.plot(gx[st], gy[st], "k.", ms=4,
+                         label="stable cycle (continuation)")[0]]
+        # one legend below the axes, off the data: plot_sweep's entries and these
+        old = ax.get_legend()
+        handles = (list(old.legend_handles) if old is not None else []) + extra
+        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14),
+                  ncol=2, fontsize=8, frameon=False)
+        fig.set_size_inches(fig.get_figwidth(), fig.get_figheight() + 0.6)
+        fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return ds, stats
