@@ -388,7 +388,7 @@ def _reach(spec: AtlasSpec, start: dict, setpoint, log) -> dict:
                 break
             tune_steps += len(r.history)
             if r.cycle_after.result == CycleResult.CONVERGED:
-                gains.update({n_: float(getattr(r.params, n_)) for n_ in spec.gains})
+                gains.update(_tuned(spec, r))
                 z = r.cycle_after.z
         if not ok:
             continue
@@ -437,13 +437,19 @@ def _robust(spec: AtlasSpec, gains: dict, rec: dict, setpoints: Setpoints,
         if (not any(h.accepted for h in r.history)
                 or r.cycle_after.result != CycleResult.CONVERGED):
             break
-        gains = dict(gains, **{n: float(getattr(r.params, n)) for n in spec.gains})
+        gains = dict(gains, **_tuned(spec, r))
         z = np.asarray(r.cycle_after.z, float)
         again = certify(_params(spec.params, gains), setpoints, spec.thresholds, z0=z,
                         opts=spec.opts, posture=spec.posture, drop=False)
         if again["status"] == "certified":
             return again, steps
     return rec, steps
+
+
+def _tuned(spec: AtlasSpec, r) -> dict:
+    """The tuned gains of a tuning result `r` (`tune_gains`, `screen_and_tune`):
+    `{name: value}` of `spec.gains` in its parameters."""
+    return {n: float(getattr(r.params, n)) for n in spec.gains}
 
 
 def screen_cell(spec: AtlasSpec, setpoint, log=None) -> dict:
@@ -470,7 +476,7 @@ def screen_cell(spec: AtlasSpec, setpoint, log=None) -> dict:
     if r is None:
         rec = {"status": "no_cycle", "tune_steps": 0}
     else:
-        gains = {n: float(getattr(r.params, n)) for n in spec.gains}
+        gains = _tuned(spec, r)
         rec = certify(_params(spec.params, gains), s, spec.thresholds,
                       z0=r.cycle_after.z, opts=spec.opts, posture=spec.posture,
                       drop=False)
