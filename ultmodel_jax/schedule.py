@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import controller as ctl
+from .hybrid import KIND_TOUCHDOWN, advance
 from .params import Params, Setpoints, Thresholds, validate, validate_state
 from .simulation import _capacity, _first_steps, _simulate
 from .solver import SolverOptions
@@ -166,8 +167,6 @@ def _simulate_scheduled(x0, phi_d0, params, gains, setpts, thresholds, n_steps, 
     """The scheduled run of `n_steps` (an integer array) steps, `gains` and `setpts`
     padded to `capacity + 1` entries (the last entry repeated), so that runs of up to
     `capacity` steps share one program, as `simulation.simulate`'s do."""
-    from .hybrid import KIND_TOUCHDOWN, advance
-
     TRACES["simulate_scheduled"] += 1
 
     def step_models(k):
