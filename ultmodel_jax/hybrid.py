@@ -150,8 +150,7 @@ def advance(hs: HybridState, params: Params, setpoints: Setpoints,
     def body(c):
         h, _, i, retry, t_cap = c
         active = ~h.done
-        t1 = jnp.where(active, h.t_phase_start + thresholds.t_phase_max, h.t)
-        t1 = jnp.maximum(t1, h.t)
+        t1 = _phase_end(h, thresholds)
         t1 = jnp.where(retry, jnp.minimum(t1, t_cap), t1)
         seg = solve_segment(h.x, h.t, t1, h.phi_d, h.stance, h.apex_enabled, params,
                             setpoints, thresholds, opts, ground=h.ground,
@@ -174,14 +173,18 @@ def advance(hs: HybridState, params: Params, setpoints: Setpoints,
     return new, kind
 
 
+def _phase_end(hs: HybridState, thresholds: Thresholds):
+    """The end of a segment's time span: the phase's time limit (`t_phase_max` after
+    the phase began), never before now; now where the run has stopped."""
+    t1 = jnp.where(~hs.done, hs.t_phase_start + thresholds.t_phase_max, hs.t)
+    return jnp.maximum(t1, hs.t)
+
+
 def _advance_one(hs: HybridState, params: Params, setpoints: Setpoints,
                  thresholds: Thresholds, opts: SolverOptions):
     """One segment solve and its transition (flat ground)."""
-    active = ~hs.done
-    t1 = jnp.where(active, hs.t_phase_start + thresholds.t_phase_max, hs.t)
-    t1 = jnp.maximum(t1, hs.t)
-    seg = solve_segment(hs.x, hs.t, t1, hs.phi_d, hs.stance, hs.apex_enabled, params,
-                        setpoints, thresholds, opts)
+    seg = solve_segment(hs.x, hs.t, _phase_end(hs, thresholds), hs.phi_d, hs.stance,
+                        hs.apex_enabled, params, setpoints, thresholds, opts)
     return apply_transition(hs, seg.x, seg.t, seg.event, seg.failure, params, setpoints,
                             thresholds)
 
