@@ -149,6 +149,22 @@ PRESETS = {
            0.3229024176714077, 0.5340352961281116, 1.2663791066655772),
         source="the atlas's global screen + gradient steps, below the continuation's "
                "boundary; docs/atlas/screen_demo2.nc"),
+    "upright_4.8_0.06": Preset(
+        name="upright_4.8_0.06", setpoint=(4.8, 0.06),
+        gains={
+            "c": 4720.91068352512,
+            "b": 156.92254054765104,
+            "K": 0.09710090449699704,
+            "phi0": 1.2121263595355831,
+            "d_vpp": 0.07177108543768591,
+            "delta": 0.47506088916489053,
+            "b_leg": 240.0825414824716,
+        },
+        z=(1.2109890881435175, 0.3142561190069315, 0.23479523938335342,
+           0.20571536839598148, 4.879763059634592, 4.894827101869377,
+           -0.019405555284131043, -0.4139364543740537, 1.2044772023526888),
+        source="the upright atlas continued below 0.07 (posture band); "
+               "docs/atlas/upright_low.nc"),
 }
 
 
