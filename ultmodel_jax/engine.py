@@ -228,8 +228,8 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     trig = jnp.where(_DIRS[:, None], up, down) & keep[None, :]
     any_trig = jnp.any(trig, axis=0)
     frac = jnp.where(trig, ev_prev / (ev_prev - ev_new), jnp.inf)
-    idx = jnp.argmin(frac, axis=0).astype(jnp.int32)
-    t_guess = t0 + jnp.clip(jnp.min(frac, axis=0), 0.0, 1.0) * (t1 - t0)
+    first, idx = _first_min(frac)
+    t_guess = t0 + jnp.clip(first, 0.0, 1.0) * (t1 - t0)
     at_limit = keep & ~any_trig & (t1 >= t_lim)
     seg_steps = lanes.seg_steps + 1
     dt_next = next_t1 - next_t0
@@ -245,6 +245,20 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
 
 
 _ZERO1 = np.zeros((1,))
+
+
+def _first_min(v):
+    """`(jnp.min(v, axis=0), jnp.argmin(v, axis=0))` for a few rows `v`, as a chain of
+    compares and selects (the same values: the first row of the minimum, a NaN counting
+    as the minimum). XLA:CPU runs `argmin`'s reduction with an index as a scalar loop:
+    about 5 % of an iteration of the pool (profiler), against a few vector operations
+    for this."""
+    best, idx = v[0], jnp.zeros(v.shape[1:], jnp.int32)
+    for i in range(1, v.shape[0]):
+        better = (v[i] < best) | (jnp.isnan(v[i]) & ~jnp.isnan(best))
+        best = jnp.where(better, v[i], best)
+        idx = jnp.where(better, i, idx)
+    return best, idx
 
 
 def _scaled_norm(y0, y1, y_err, opts: SolverOptions):
@@ -291,44 +305,73 @@ def _plain_update(L: Lane, st) -> Lane:
     )
 
 
-def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
-    """For a lane whose step crossed an event (or hit a limit): locate the event on the
-    dense interpolant, polish it on a fresh step (`_polish_event`), apply the
-    transition, restart the solver. Returns the lane and whether its run finished."""
+def _event_time(L: Lane, st, idx, t_guess, on, opts: SolverOptions):
+    """One lane's event time: the root of event function `idx` on the solver's dense
+    interpolant of the step (`optimistix.Newton` from `t_guess`); a lane with `on`
+    False solves a trivial problem (converged at once)."""
     hs = L.hs
     args = _args(hs, L.params, L.setpoints, L.thresholds)
+    interp = rk.tableau(opts.solver).interpolation(t0=st.t0, t1=st.t1, y0=hs.x,
+                                                   y1=st.y1, k=st.k)
+
+    def g(t, _):
+        val = _event_values(t, interp.evaluate(t), args)[idx]
+        return jnp.where(on, val, t - t_guess)
+
+    sol = optx.root_find(g, optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
+                         t_guess, options=dict(lower=st.t0, upper=st.t1),
+                         throw=False, max_steps=64)
+    return jnp.clip(sol.value, st.t0, st.t1)
+
+
+def _event_update(L: Lane, st, soa, n_steps, opts: SolverOptions):
+    """For the lanes of the event path (`L` and `st` with a leading lane axis; `soa`:
+    the same lanes and steps in struct-of-arrays view, `(L, st)`), whose step crossed
+    an event (or hit a limit): locate the event on the dense interpolant
+    (`_event_time`, per lane), polish it on a fresh step (`_polish_event`, on the
+    struct-of-arrays view: in the lanes-first layout the step cost about 4x as much per
+    lane as the pool's own), apply the transition, restart the solver. Returns the
+    lanes and whether their runs finished."""
+    L_s, st_s = soa
+    args_s = _args(L_s.hs, L_s.params, L_s.setpoints, L_s.thresholds)
     tab = rk.tableau(opts.solver)
-    interp = tab.interpolation(t0=st.t0, t1=st.t1, y0=hs.x, y1=st.y1, k=st.k)
-    trig = st.trig
 
     def locate(idx, t_guess, on):
-        def g(t, _):
-            # lanes without a crossing solve a trivial problem (converged at once)
-            val = _event_values(t, interp.evaluate(t), args)[idx]
-            return jnp.where(on, val, t - t_guess)
-
-        sol = optx.root_find(g, optx.Newton(rtol=opts.event_tol, atol=opts.event_tol),
-                             t_guess, options=dict(lower=st.t0, upper=st.t1),
-                             throw=False, max_steps=64)
-        t_ev = jnp.clip(sol.value, st.t0, st.t1)
-        return _polish_event(tab, st.t0, hs.x, L.f0, args, t_ev, idx, st.t1)
+        t_ev = jax.vmap(lambda l, s, i, g, o: _event_time(l, s, i, g, o, opts))(
+            L, st, idx, t_guess, on)
+        t_ev, x_ev = _polish_event(tab, st_s.t0, L_s.hs.x, L_s.f0, args_s, t_ev, idx,
+                                   st_s.t1)
+        return t_ev, x_ev.T
 
     idx = st.idx
-    t_ev, x_ev = locate(idx, st.t_guess, trig)
-    tr = L.thresholds.terrain
-    if not tr.is_flat:
+    t_ev, x_ev = locate(idx, st.t_guess, st.trig)
+    if not L.thresholds.terrain.is_flat:  # (lanes-first: the shape's last axis)
         # An event found with the foot beyond its ground piece's edge came after the
         # foot passed the edge (the linear estimates ordered them wrongly): locate
         # the edge instead (as `hybrid.advance` does for `simulate`).
-        beyond = (trig & ~hs.stance & (idx != ev.EV_EDGE)
-                  & (terrain.edge_distance(tr, hs.ground, x_ev[IX["x_f"]])
-                     < -hybrid.EDGE_TOL))
-        e0, e1 = L.ev_prev[ev.EV_EDGE], st.ev_new[ev.EV_EDGE]
-        guess = st.t0 + jnp.clip(e0 / (e0 - e1), 0.0, 1.0) * (st.t1 - st.t0)
-        t_e, x_e = locate(jnp.asarray(ev.EV_EDGE, jnp.int32),
-                          jnp.where(beyond, guess, st.t_guess), beyond)
+        def edge_guess(L1, st1, idx1, x1):
+            hs = L1.hs
+            beyond = (st1.trig & ~hs.stance & (idx1 != ev.EV_EDGE)
+                      & (terrain.edge_distance(L1.thresholds.terrain, hs.ground,
+                                               x1[IX["x_f"]]) < -hybrid.EDGE_TOL))
+            e0, e1 = L1.ev_prev[ev.EV_EDGE], st1.ev_new[ev.EV_EDGE]
+            guess = st1.t0 + jnp.clip(e0 / (e0 - e1), 0.0, 1.0) * (st1.t1 - st1.t0)
+            return beyond, jnp.where(beyond, guess, st1.t_guess)
+
+        beyond, guess = jax.vmap(edge_guess)(L, st, idx, x_ev)
+        t_e, x_e = locate(jnp.full_like(idx, ev.EV_EDGE), guess, beyond)
         idx = jnp.where(beyond, ev.EV_EDGE, idx).astype(jnp.int32)
-        t_ev, x_ev = jnp.where(beyond, t_e, t_ev), jnp.where(beyond, x_e, x_ev)
+        t_ev = jnp.where(beyond, t_e, t_ev)
+        x_ev = jnp.where(beyond[:, None], x_e, x_ev)
+    return jax.vmap(lambda l, s, i, te, xe: _apply_event(l, s, i, te, xe, n_steps))(
+        L, st, idx, t_ev, x_ev)
+
+
+def _apply_event(L: Lane, st, idx, t_ev, x_ev, n_steps):
+    """One lane: the transition at the located event `(t_ev, x_ev)` (or, without a
+    crossing, at the step's end), and the solver restarted after it."""
+    hs = L.hs
+    trig = st.trig
     event = jnp.where(trig, idx, ev.EV_NONE)
     t_tr = jnp.where(trig, t_ev, st.t1)
     x_tr = jnp.where(trig, x_ev, st.y1)
@@ -356,7 +399,8 @@ def _event_update(L: Lane, st, n_steps, opts: SolverOptions):
 
 
 def _polish_event(tab, t0, x0, f0, args, t_ev, idx, t1):
-    """The event time and state, polished on a fresh solver step from `(t0, x0)`.
+    """The event time and state, polished on a fresh solver step from `(t0, x0)`, for
+    lanes in struct-of-arrays layout (states `(10, lanes)`, the rest `(lanes,)`).
 
     The root on the dense interpolant is only as good as the interpolant, and
     diffrax's `Dopri8` interpolant is far less accurate inside a step than the step's
@@ -369,8 +413,15 @@ def _polish_event(tab, t0, x0, f0, args, t_ev, idx, t1):
     interpolant's error, so the neglected term (half its square times the state's
     second derivative) is far below the step's own error."""
     y, _, f, _ = rk.step(tab, ctl.vector_field, t0, x0, t_ev - t0, f0, args)
-    g, dg = jax.jvp(lambda t, x: _event_values(t, x, args)[idx], (t_ev, y),
-                    (jnp.ones_like(t_ev), f))
+
+    def value(t, x):  # event function `idx` of each lane
+        v = _event_values(t, x, args)
+        out = v[0]
+        for i in range(1, v.shape[0]):
+            out = jnp.where(idx == i, v[i], out)
+        return out
+
+    g, dg = jax.jvp(value, (t_ev, y), (jnp.ones_like(t_ev), f))
     dt = -g / dg
     dt = jnp.clip(t_ev + jnp.where(jnp.isfinite(dt), dt, 0.0), t0, t1) - t_ev
     return t_ev + dt, y + dt * f
@@ -654,8 +705,8 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         # the stage increments of the selected lanes only, `(lanes, stages, 10)`
         k = rk.increments(fs, sub_st.t1 - sub_st.t0)
         sub_st = dataclasses.replace(sub_st, k=jnp.moveaxis(k, -1, 0), valid=valid)
-        sub_new, fin = jax.vmap(lambda L, s: _event_update(L, s, n_steps, opts))(
-            sub, sub_st)
+        soa = (lane_layout.unpack_soa(sub_packed), st_layout.unpack_soa(st_packed))
+        sub_new, fin = _event_update(sub, sub_st, soa, n_steps, opts)
         # a lane that was already done only needs to be reported and refilled
         was_done = sub.hs.done
         sub_new = jax.tree_util.tree_map(
@@ -705,7 +756,11 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         n_done = jnp.sum(fin).astype(jnp.int32)
         n_fin = n_fin + n_done
         head = jnp.minimum(head + n_done, qn)
-        packed = _put_packed(packed, jnp.where(valid & go, sel, n_lanes), sub_new)
+        # (only where the event path ran: the write-back reads and writes every
+        # matrix of the pool, and most iterations handle no event)
+        packed = jax.lax.cond(
+            go, lambda pk, sn: _put_packed(pk, jnp.where(valid, sel, n_lanes), sn),
+            lambda pk, sn: pk, packed, sub_new)
         handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
             stats.iterations + 1,

@@ -1,0 +1,140 @@
+"""Paired A/B of the sweep engine's pool program: `ultmodel_jax/engine.py` at a baseline
+commit against this checkout's, in one process, alternating.
+
+    python sweeps/engine_ab.py --baseline HEAD [--pairs 30] [--iterations 1000] [--json]
+
+This project's machine drifts in speed within minutes (the full benchmark's figure
+moved by 15 % between two runs of the same code), which hides a change of a few
+percent. So both versions' pool programs are compiled in one process, on one CPU
+device, and run one right after the other, `--pairs` times, each run `--iterations`
+solver iterations of `pool_advance` over the benchmark's basin map (4 096 random
+offsets around its stable cycle, 512 lanes, Dopri8 at rtol 1e-9 / atol 1e-10); the
+ratio of each pair (this checkout / baseline) is robust to the slow drift. Prints
+the median ratio and its quartiles, and whether the two pools' states after the first
+run are bit for bit the same. Only `engine.py` comes from the baseline (its relative
+imports made absolute): the rest of the package is this checkout's, so this compares
+changes to the engine module alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _baseline_module(commit: str):
+    src = subprocess.run(["git", "-C", ROOT, "show", f"{commit}:ultmodel_jax/engine.py"],
+                         check=True, capture_output=True, text=True).stdout
+    lines = []
+    for line in src.splitlines(keepends=True):
+        if line.startswith("from . import "):
+            line = "from ultmodel_jax import " + line[len("from . import "):]
+        elif line.startswith("from ."):
+            line = "from ultmodel_jax." + line[len("from ."):]
+        lines.append(line)
+    path = os.path.join(tempfile.mkdtemp(prefix="engine-ab-"), "engine_baseline.py")
+    with open(path, "w") as f:
+        f.write("".join(lines))
+    spec = importlib.util.spec_from_file_location("engine_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # (dataclasses look their module up there)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--baseline", default="HEAD", help="git commit of the baseline engine")
+    ap.add_argument("--pairs", type=int, default=30)
+    ap.add_argument("--iterations", type=int, default=1000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1 "
+                                       "--xla_cpu_prefer_vector_width=512")
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import ultmodel_jax as u
+    from ultmodel_jax import engine
+    from ultmodel_jax.cycles import newton_fixed_point
+    from ultmodel_jax.params import Thresholds
+    from ultmodel_jax.return_maps import apex_to_state
+    from ultmodel_jax.runner import solver_options
+    from ultmodel_jax.starts import STABLE_GUESS
+
+    base = _baseline_module(args.baseline)
+    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
+    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
+    x_star, phi = apex_to_state(fp.z)
+    m, lanes = 4096, 512
+    rng = np.random.default_rng(0)
+    x0 = np.tile(np.asarray(x_star), (m, 1))
+    x0[:, 1] += rng.uniform(-0.04, 0.04, m)
+    x0[:, 5] += rng.uniform(-0.4, 0.4, m)
+    opts = solver_options("Dopri8", 1e-9, 1e-10)
+
+    def program(E):
+        def rows(tree):
+            return jax.tree_util.tree_map(
+                lambda a: jnp.broadcast_to(jnp.asarray(a), (m,) + jnp.shape(a)), tree)
+
+        cells = E.Cells(rows(p), rows(s), rows(Thresholds()), jnp.asarray(x0),
+                        jnp.full((m,), float(phi)), jnp.ones((m,), bool))
+
+        def run(c):
+            pool = E.pool_init(c, lanes, opts)
+            q = E.Queue(c, jnp.arange(m, dtype=jnp.int32), jnp.asarray(m, jnp.int32),
+                        jnp.asarray(False))
+            pool, fin = E.pool_advance(pool, q, 100, args.iterations, opts)
+            return pool.packed, fin.n
+
+        return jax.jit(run), cells
+
+    (f0, c0), (f1, c1) = program(base), program(engine)
+    t = time.perf_counter()
+    out0 = jax.block_until_ready(f0(c0))
+    out1 = jax.block_until_ready(f1(c1))
+    compile_s = time.perf_counter() - t
+    same = all(np.array_equal(np.asarray(out0[0][g]), np.asarray(out1[0][g]),
+                              equal_nan=True) for g in out0[0])
+    t_base, t_this = [], []
+    for _ in range(args.pairs):
+        for f, c, ts in ((f0, c0, t_base), (f1, c1, t_this)):
+            t = time.perf_counter()
+            jax.block_until_ready(f(c))
+            ts.append(time.perf_counter() - t)
+    t_base, t_this = np.array(t_base), np.array(t_this)
+    r = t_this / t_base
+    out = {
+        "baseline": args.baseline,
+        "pairs": args.pairs,
+        "iterations": args.iterations,
+        "lanes": lanes,
+        "cells": m,
+        "pools_bit_equal": bool(same),
+        "ratio_median": float(np.median(r)),
+        "ratio_q25": float(np.quantile(r, 0.25)),
+        "ratio_q75": float(np.quantile(r, 0.75)),
+        "us_per_iteration_baseline": float(1e6 * np.median(t_base) / args.iterations),
+        "us_per_iteration_this": float(1e6 * np.median(t_this) / args.iterations),
+        "compile_and_first_runs_s": compile_s,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:34s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
