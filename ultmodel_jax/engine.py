@@ -250,9 +250,9 @@ _ZERO1 = np.zeros((1,))
 def _first_min(v):
     """`(jnp.min(v, axis=0), jnp.argmin(v, axis=0))` for a few rows `v`, as a chain of
     compares and selects (the same values: the first row of the minimum, a NaN counting
-    as the minimum). XLA:CPU runs `argmin`'s reduction with an index as a scalar loop:
-    about 5 % of an iteration of the pool (profiler), against a few vector operations
-    for this."""
+    as the minimum). XLA:CPU runs `argmin`'s reduction with an index as a scalar loop,
+    a few percent of an iteration of the pool under the profiler; this is a few vector
+    operations (docs/benchmarks.md)."""
     best, idx = v[0], jnp.zeros(v.shape[1:], jnp.int32)
     for i in range(1, v.shape[0]):
         better = (v[i] < best) | (jnp.isnan(v[i]) & ~jnp.isnan(best))
@@ -329,9 +329,8 @@ def _event_update(L: Lane, st, soa, n_steps, opts: SolverOptions):
     the same lanes and steps in struct-of-arrays view, `(L, st)`), whose step crossed
     an event (or hit a limit): locate the event on the dense interpolant
     (`_event_time`, per lane), polish it on a fresh step (`_polish_event`, on the
-    struct-of-arrays view: in the lanes-first layout the step cost about 4x as much per
-    lane as the pool's own), apply the transition, restart the solver. Returns the
-    lanes and whether their runs finished."""
+    struct-of-arrays view, the layout of the pool's own step), apply the transition,
+    restart the solver. Returns the lanes and whether their runs finished."""
     L_s, st_s = soa
     args_s = _args(L_s.hs, L_s.params, L_s.setpoints, L_s.thresholds)
     tab = rk.tableau(opts.solver)
