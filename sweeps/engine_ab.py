@@ -11,42 +11,33 @@ solver iterations of `pool_advance` over the benchmark's basin map (4 096 random
 offsets around its stable cycle, 512 lanes, Dopri8 at rtol 1e-9 / atol 1e-10); the
 ratio of each pair (this checkout / baseline) is robust to the slow drift. Prints
 the median ratio and its quartiles, and whether the two pools' states after the first
-run are bit for bit the same. Only `engine.py` comes from the baseline (its relative
-imports made absolute): the rest of the package is this checkout's, so this compares
-changes to the engine module alone.
+run are bit for bit the same. Only `engine.py` comes from the baseline (run as a
+module of this checkout's package): the rest of the package is this checkout's, so
+this compares changes to the engine module alone.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
+import types
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _baseline_module(commit: str):
+    """`ultmodel_jax/engine.py` at `commit`, run as a module of this checkout's package
+    (its relative imports resolve to it), without a file."""
     src = subprocess.run(["git", "-C", ROOT, "show", f"{commit}:ultmodel_jax/engine.py"],
                          check=True, capture_output=True, text=True).stdout
-    lines = []
-    for line in src.splitlines(keepends=True):
-        if line.startswith("from . import "):
-            line = "from ultmodel_jax import " + line[len("from . import "):]
-        elif line.startswith("from ."):
-            line = "from ultmodel_jax." + line[len("from ."):]
-        lines.append(line)
-    path = os.path.join(tempfile.mkdtemp(prefix="engine-ab-"), "engine_baseline.py")
-    with open(path, "w") as f:
-        f.write("".join(lines))
-    spec = importlib.util.spec_from_file_location("engine_baseline", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # (dataclasses look their module up there)
-    spec.loader.exec_module(mod)
+    mod = types.ModuleType("ultmodel_jax._engine_baseline")
+    mod.__package__ = "ultmodel_jax"
+    sys.modules[mod.__name__] = mod  # (dataclasses look their module up there)
+    exec(compile(src, f"{commit}:ultmodel_jax/engine.py", "exec"), mod.__dict__)
     return mod
 
 
