@@ -184,7 +184,7 @@ class StepRecord(eqx.Module):
     valid: jnp.ndarray | None = None  # a real lane (event path)
 
 
-def _soa_step(lanes: Lane, opts: SolverOptions):
+def _soa_step(lanes: Lane, opts: SolverOptions, buffer=None):
     """One solver step of every lane, with event detection (no transition yet),
     computed in struct-of-arrays layout.
 
@@ -211,8 +211,10 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
     t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
     x = hs.x
     tab = rk.tableau(opts.solver)
-    y1, y_err, f1, fs = jax.lax.optimization_barrier(
-        rk.step(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0, args))
+    if buffer is None:  # (`rk.step_in`: the pool carries the stages' buffer)
+        buffer = jnp.zeros((tab.stages,) + x.shape, x.dtype)
+    y1, y_err, f1, fs, buffer = jax.lax.optimization_barrier(
+        rk.step_in(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0, args, buffer))
     err = _scaled_norm(x, y1, y_err, opts)
     pid = _prescaled_pid()
     keep, next_t0, next_t1, _, pid_state, _ = jax.vmap(
@@ -241,7 +243,7 @@ def _soa_step(lanes: Lane, opts: SolverOptions):
                     ev_new=ev_new, trig=any_trig, idx=idx, t_guess=t_guess,
                     seg_steps=seg_steps, failure=jnp.asarray(failure, jnp.int32),
                     running=running, need=need, t0=t0, t1=t1)
-    return st, fs
+    return st, fs, buffer
 
 
 _ZERO1 = np.zeros((1,))
@@ -691,7 +693,7 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
     zero = jnp.asarray(0, jnp.int32)
 
     def cond(c):
-        packed, _, _, n_fin, head, _, it = c
+        packed, _, _, n_fin, head, _, it, _ = c
         active = jnp.any(lane_layout.unpack(packed).cell >= 0) | (head < qn)
         return active & (it < max_iterations) & ~(queue.more & (head >= qn))
 
@@ -729,9 +731,11 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
                 jnp.full((E,), -1, jnp.int32), res)
 
     def body(c):
-        packed, out, fin_ids, n_fin, head, stats, it = c
+        packed, out, fin_ids, n_fin, head, stats, it, buffer = c
         lanes = lane_layout.unpack_soa(packed)
-        st, fs = _soa_step(lanes, opts)
+        # (the stages' buffer is carried: filling a fresh one with zeros in every
+        # iteration cost a few percent of it)
+        st, fs, buffer = _soa_step(lanes, opts, buffer)
         # lanes loaded done (invalid start, padding) also need the finish path
         need = st.need | ((lanes.cell >= 0) & lanes.hs.done)
         lanes = _plain_update(lanes, st)
@@ -767,10 +771,11 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
             stats.accepted_steps + jnp.sum(st.running & st.keep & ~st.need)
             + handled,
             stats.deferred + jnp.where(go, jnp.maximum(n_need - E, 0), n_need))
-        return packed, out, fin_ids, n_fin, head, stats, it + 1
+        return packed, out, fin_ids, n_fin, head, stats, it + 1, buffer
 
-    packed, out, fin_ids, n_fin, head, stats, _ = jax.lax.while_loop(
+    buffer0 = jnp.zeros((rk.tableau(opts.solver).stages, 10, n_lanes), jnp.float64)
+    packed, out, fin_ids, n_fin, head, stats, *_ = jax.lax.while_loop(
         cond, body, (lane_layout.pack(lanes), out0, fin_ids0, zero, head0, pool.stats,
-                     zero))
+                     zero, buffer0))
     in_flight = jnp.sum(lane_layout.unpack(packed).cell >= 0).astype(jnp.int32)
     return Pool(packed, stats), Finished(fin_ids, out, n_fin, head, in_flight)

@@ -91,6 +91,20 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
     coefficients as array elements, it differed from the unrolled step in the last
     bit in 33 of 200 random steps of a test field; the switch gave none of 200.)"""
     n = len(tab.a)
+    buffer = jnp.zeros((n + 1,) + jnp.shape(f0), jnp.result_type(f0))
+    return _stages(tab, f, t0, y0, dt, f0, args, buffer)[:4]
+
+
+def step_in(tab: ERK, f, t0, y0, dt, f0, args, buffer):
+    """`step`, its stages built in `buffer` (`(stages,) + f0.shape`, e.g. the previous
+    step's, carried by a loop; its contents are never read, each stage is written
+    before it is used): `(y1, y_error, f1, fs, buffer)`. The same values as `step`,
+    without filling a fresh buffer with zeros in every step."""
+    return _stages(tab, f, t0, y0, dt, f0, args, buffer)
+
+
+def _stages(tab, f, t0, y0, dt, f0, args, buffer):
+    n = len(tab.a)
 
     def combination(row):
         return lambda ks: _comb(y0, dt, row, [ks[j] for j in range(len(row))])
@@ -103,12 +117,12 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
         yi = jax.lax.switch(i, branches, ks)
         return ks.at[i + 1].set(f(t0 + c[i] * dt, yi, args)), yi
 
-    ks0 = jnp.zeros((n + 1,) + jnp.shape(f0), jnp.result_type(f0)).at[0].set(f0)
+    ks0 = buffer.at[0].set(f0)
     ks, y1 = jax.lax.fori_loop(0, n, stage, (ks0, jnp.asarray(y0, ks0.dtype)))
     # FSAL: the last stage's input is the solution, y1 = y0 + dt sum(b_i k_i)
     fs = tuple(ks[i] for i in range(n + 1))
     y_err = dt * sum(e * k for e, k in zip(tab.e, fs, strict=True) if e != 0.0)
-    return y1, y_err, fs[-1], fs
+    return y1, y_err, fs[-1], fs, ks
 
 
 def increments(fs, dt):
