@@ -346,7 +346,7 @@ def _event_update(L: Lane, st, soa, n_steps, opts: SolverOptions):
 
     idx = st.idx
     t_ev, x_ev = locate(idx, st.t_guess, st.trig)
-    if not L.thresholds.terrain.is_flat:  # (lanes-first: the shape's last axis)
+    if not L.thresholds.terrain.is_flat:
         # An event found with the foot beyond its ground piece's edge came after the
         # foot passed the edge (the linear estimates ordered them wrongly): locate
         # the edge instead (as `hybrid.advance` does for `simulate`).

@@ -71,8 +71,10 @@ class Terrain(eqx.Module):
 
     @property
     def is_flat(self) -> bool:
-        """No breakpoint (static: the shape decides, never a value)."""
-        return self.breaks.shape[-1] == 0
+        """No breakpoint (static: the shape decides, never a value). In any layout:
+        one run's `(n,)`, cells first `(cells, n)`, and the sweep engine's rows
+        `(n, lanes)` (so the size, not the last axis)."""
+        return self.breaks.shape[-1] == 0 or self.breaks.size == 0
 
     def as_json(self) -> dict:
         return {"breaks": np.asarray(self.breaks).tolist(),
