@@ -3,9 +3,10 @@
 `tune_gains` optimises a subset of controller gains (and optionally set-points) with
 optax. Every iteration
 
-1. finds the cycle `z*(u)` by Newton (optimistix), started at the IFT prediction from
-   the previous cycle; its derivative `dz*/du = (I - DP)^{-1} dP/du` is the implicit
-   function theorem at the fixed point (never unrolled hops; see `_Problem.fixed_point`);
+1. finds the cycle `z*(u)` by Newton, started at the IFT prediction from the previous
+   cycle; its derivative `dz*/du = (I - DP)^{-1} dP/du` is the implicit function
+   theorem at the fixed point, with the map's Jacobians in `z` and `u` from Newton's
+   last step (never unrolled hops; see `_Problem.fixed_point` and `_Problem._newton`);
 2. evaluates the objective on that cycle and its gradient by forward-mode autodiff
    (`jax.jacfwd` over the few tuned values; the Jacobian `DP(z*)` inside is itself a
    `jacfwd` through the event-handled solves, so the gradient is forward-over-forward);
@@ -83,10 +84,8 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optax
-import optimistix as optx
 
 from .cycles import (
     STRUCTURAL_ZEROS,
@@ -338,26 +337,64 @@ class _Problem(eqx.Module):
     def fixed_point(self, u, z0):
         """The cycle near `z0`; its derivative in `u` is the IFT tangent.
 
-        Newton runs on stop-gradient values; the returned `z` equals its root `z_s`
-        and carries the tangent `(I - DP)^{-1} dP/du` through the identity
-        `z = z_s + (I - DP_s)^{-1} (r(u) - r_s)`, `r(u) = P(z_s, u) - z_s` (first-order
-        exact at the fixed point). optimistix's `ImplicitAdjoint` computes the same
-        tangent but raises inside jit when the cycle is lost (a singular or NaN
-        operator), and a lost cycle must be a rejected step, not a crash."""
+        Newton (`_newton`) runs on stop-gradient values and returns the root `z_s`
+        with the map's Jacobians in `z` and in `u` there, `J_s` and `D_s`; the
+        returned `z` equals `z_s` and carries the tangent `(I - J_s)^{-1} D_s du`
+        through `z = z_s + (I - J_s)^{-1} D_s (u - u_s)` (`u_s = u` with its tangent
+        stopped: the primal difference is 0 exactly). optimistix's `ImplicitAdjoint`
+        computes the same tangent but raises inside jit when the cycle is lost (a
+        singular or NaN operator), and a lost cycle must be a rejected step, not a
+        crash."""
         u_s = jax.lax.stop_gradient(u)
+        z_s, iters, J_s, D_s = jax.lax.stop_gradient(self._newton(u_s, z0))
+        dz = jnp.linalg.solve(jnp.eye(z_s.shape[0]) - J_s, D_s @ (u - u_s))
+        return z_s + dz, iters, J_s
 
-        def F(z, uu):
-            r = self.map(z, uu)
-            return jnp.where(r.result == Result.COMPLETED, r.z - z, jnp.nan)
+    def _newton(self, u, z0):
+        """`(z, iterations, J, D)`: Newton on `P(z, u) = z` from `z0`, and the map's
+        Jacobians `J = dP/dz` and `D = dP/du` at the root.
 
-        sol = optx.root_find(
-            F, optx.Newton(rtol=self.tol, atol=self.tol, linear_solver=lx.LU()), z0,
-            args=u_s, throw=False, max_steps=self.max_newton)
-        z_s = jax.lax.stop_gradient(sol.value)
-        J_s = jax.lax.stop_gradient(jax.jacfwd(lambda zz: self.map(zz, u_s).z)(z_s))
-        r = self.map(z_s, u).z - z_s
-        dz = jnp.linalg.solve(jnp.eye(z_s.shape[0]) - J_s, r - jax.lax.stop_gradient(r))
-        return z_s + dz, sol.stats["num_steps"], J_s
+        Every step evaluates the map with its Jacobian in `z` and in `u` in one
+        forward pass (`jax.jacfwd` over `(z, u)` together), so that the program holds
+        one copy of that pass: the loop's. The Jacobians returned are those of the
+        last step, at `z_k`, the root's `z_{k+1}` being within the step's tolerance of
+        it (`|z_{k+1} - z_k| <= tol (1 + |z|)` in every component: the tangent they
+        give is off by that relatively). (optimistix's `Newton`, with the Jacobians for
+        the tangent in separate passes, held three copies of the map's forward pass:
+        the objective's program was 1.2-1.5x as large and compiled 1.4-1.6x as long,
+        docs/developer.md.) Stops once a step is that small, after
+        `max_newton` steps, or at a NaN (a fall: the map did not complete); the
+        driver's convergence test is the residual of the objective's own map."""
+        nz = z0.shape[0]
+
+        def jets(z):
+            def f(w):
+                m = self.map(w[:nz], u + w[nz:])
+                return m.z, (m.z, m.result)
+
+            w = jnp.concatenate([z, jnp.zeros_like(u)])
+            D, (pz, res) = jax.jacfwd(f, has_aux=True)(w)
+            F = jnp.where(res == Result.COMPLETED, pz - z, jnp.nan)
+            return F, D[:, :nz], D[:, nz:]
+
+        def cond(c):
+            _, k, small, *_ = c
+            return (k < self.max_newton) & ~small
+
+        def body(c):
+            z, k, _, _, _ = c
+            F, J, D = jets(z)
+            step = jnp.linalg.solve(J - jnp.eye(nz), -F)
+            z_new = z + step
+            small = jnp.all(jnp.abs(step) <= self.tol * (1.0 + jnp.abs(z_new)))
+            bad = ~jnp.all(jnp.isfinite(z_new))
+            return z_new, k + 1, small | bad, J, D
+
+        n_u = u.shape[0]
+        z, k, _, J, D = jax.lax.while_loop(
+            cond, body, (z0, jnp.asarray(0, jnp.int32), jnp.asarray(False),
+                         jnp.zeros((nz, nz), z0.dtype), jnp.zeros((nz, n_u), z0.dtype)))
+        return z, k, J, D
 
     def terms(self, u, z0):
         """Objective and its parts at the cycle found from `z0` (differentiable in
