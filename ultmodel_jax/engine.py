@@ -158,46 +158,6 @@ def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
     )
 
 
-def _init_lanes_soa(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
-    """`_init_lane` for a vector of indices `i` at once, in struct-of-arrays view (each
-    leaf with the lane axis last, as `_Packed.unpack_soa` gives it): the same
-    arithmetic on rows, as the pool's own step runs it."""
-    e = i.shape[0]
-    n = cells.x0.shape[0]
-    j = jnp.clip(i, 0, n - 1)
-    take = lambda tree: jax.tree_util.tree_map(  # noqa: E731
-        lambda a: jnp.moveaxis(a[j], 0, -1), tree)
-    p, s, th = take(cells.params), take(cells.setpoints), take(cells.thresholds)
-    x0, phi0 = take(cells.x0), cells.phi_d0[j]
-    hs = start_check(flight_start(x0, 0.0, phi0, th), p, th, TRIG)
-    args = _args(hs, p, s, th)
-    dt0 = jnp.asarray(INITIAL_DT, jnp.float64)
-    _, pid_state = _prescaled_pid().init(_TERM, 0.0, th.t_phase_max, x0, dt0, args,
-                                         opts.solver.func,
-                                         rk.tableau(opts.solver).error_order)
-    in_range = (i >= 0) & (i < (n if n_valid is None else n_valid))
-    lanes = Lane(
-        hs=hs,
-        n_td=jnp.asarray(0, jnp.int32),
-        dt=dt0,
-        f0=ctl.vector_field(0.0, x0, args),
-        pid_state=pid_state,
-        ev_prev=_event_values(0.0, x0, args),
-        seg_steps=jnp.asarray(0, jnp.int32),
-        cell=jnp.where(in_range & cells.real[j], i, -1).astype(jnp.int32),
-        params=p,
-        setpoints=s,
-        thresholds=th,
-        apex_x=jnp.full((10, e), jnp.nan),
-        apex_phi_d=jnp.asarray(jnp.nan),
-    )
-    # the fields that are the same in every lane, broadcast to the lanes
-    shapes = jax.eval_shape(lambda: _init_lane(cells, jnp.asarray(0, jnp.int32), opts))
-    return jax.tree_util.tree_map(
-        lambda a, sh: jnp.broadcast_to(a, sh.shape + (e,)).astype(sh.dtype), lanes,
-        shapes)
-
-
 class StepRecord(eqx.Module):
     """One solver step of every lane before its transition (`_soa_step`): the
     candidate, the controller's verdict and the event detection. Fields in
@@ -370,11 +330,9 @@ def _event_update(L: Lane, st, soa, n_steps, opts: SolverOptions):
     """For the lanes of the event path (`L` and `st` with a leading lane axis; `soa`:
     the same lanes and steps in struct-of-arrays view, `(L, st)`), whose step crossed
     an event (or hit a limit): locate the event on the dense interpolant
-    (`_event_time`, per lane), polish it on a fresh step (`_polish_event`), apply the
-    transition and restart the solver (`_apply_event`); the last two on the
-    struct-of-arrays view, the layout of the pool's own step (lanes-first they cost
-    several times as much per lane). Returns the lanes, in struct-of-arrays view, and
-    whether their runs finished."""
+    (`_event_time`, per lane), polish it on a fresh step (`_polish_event`, on the
+    struct-of-arrays view, the layout of the pool's own step), apply the transition,
+    restart the solver. Returns the lanes and whether their runs finished."""
     L_s, st_s = soa
     args_s = _args(L_s.hs, L_s.params, L_s.setpoints, L_s.thresholds)
     tab = rk.tableau(opts.solver)
@@ -382,33 +340,37 @@ def _event_update(L: Lane, st, soa, n_steps, opts: SolverOptions):
     def locate(idx, t_guess, on):
         t_ev = jax.vmap(lambda l, s, i, g, o: _event_time(l, s, i, g, o, opts))(
             L, st, idx, t_guess, on)
-        return _polish_event(tab, st_s.t0, L_s.hs.x, L_s.f0, args_s, t_ev, idx,
-                             st_s.t1)
+        t_ev, x_ev = _polish_event(tab, st_s.t0, L_s.hs.x, L_s.f0, args_s, t_ev, idx,
+                                   st_s.t1)
+        return t_ev, x_ev.T
 
-    idx = st_s.idx
-    t_ev, x_ev = locate(idx, st_s.t_guess, st_s.trig)
+    idx = st.idx
+    t_ev, x_ev = locate(idx, st.t_guess, st.trig)
     if not L.thresholds.terrain.is_flat:
         # An event found with the foot beyond its ground piece's edge came after the
         # foot passed the edge (the linear estimates ordered them wrongly): locate
         # the edge instead (as `hybrid.advance` does for `simulate`).
-        hs = L_s.hs
-        beyond = (st_s.trig & ~hs.stance & (idx != ev.EV_EDGE)
-                  & (terrain.edge_distance(L_s.thresholds.terrain, hs.ground,
-                                           x_ev[IX["x_f"]]) < -hybrid.EDGE_TOL))
-        e0, e1 = L_s.ev_prev[ev.EV_EDGE], st_s.ev_new[ev.EV_EDGE]
-        guess = st_s.t0 + jnp.clip(e0 / (e0 - e1), 0.0, 1.0) * (st_s.t1 - st_s.t0)
-        guess = jnp.where(beyond, guess, st_s.t_guess)
+        def edge_guess(L1, st1, idx1, x1):
+            hs = L1.hs
+            beyond = (st1.trig & ~hs.stance & (idx1 != ev.EV_EDGE)
+                      & (terrain.edge_distance(L1.thresholds.terrain, hs.ground,
+                                               x1[IX["x_f"]]) < -hybrid.EDGE_TOL))
+            e0, e1 = L1.ev_prev[ev.EV_EDGE], st1.ev_new[ev.EV_EDGE]
+            guess = st1.t0 + jnp.clip(e0 / (e0 - e1), 0.0, 1.0) * (st1.t1 - st1.t0)
+            return beyond, jnp.where(beyond, guess, st1.t_guess)
+
+        beyond, guess = jax.vmap(edge_guess)(L, st, idx, x_ev)
         t_e, x_e = locate(jnp.full_like(idx, ev.EV_EDGE), guess, beyond)
         idx = jnp.where(beyond, ev.EV_EDGE, idx).astype(jnp.int32)
         t_ev = jnp.where(beyond, t_e, t_ev)
-        x_ev = jnp.where(beyond, x_e, x_ev)
-    return _apply_event(L_s, st_s, idx, t_ev, x_ev, n_steps)
+        x_ev = jnp.where(beyond[:, None], x_e, x_ev)
+    return jax.vmap(lambda l, s, i, te, xe: _apply_event(l, s, i, te, xe, n_steps))(
+        L, st, idx, t_ev, x_ev)
 
 
 def _apply_event(L: Lane, st, idx, t_ev, x_ev, n_steps):
-    """The transition at the located event `(t_ev, x_ev)` (or, without a crossing, at
-    the step's end), and the solver restarted after it: elementwise, for one lane or
-    for lanes in struct-of-arrays view (a lane's values broadcast over its rows)."""
+    """One lane: the transition at the located event `(t_ev, x_ev)` (or, without a
+    crossing, at the step's end), and the solver restarted after it."""
     hs = L.hs
     trig = st.trig
     event = jnp.where(trig, idx, ev.EV_NONE)
@@ -430,7 +392,7 @@ def _apply_event(L: Lane, st, idx, t_ev, x_ev, n_steps):
          ctl.vector_field(new_hs.t, new_hs.x, args_new),
          st.pid_state,
          _event_values(new_hs.t, new_hs.x, args_new),
-         jnp.zeros_like(L.seg_steps),
+         jnp.asarray(0, jnp.int32),
          jnp.where(is_apex, new_hs.x, L.apex_x),
          jnp.where(is_apex, new_hs.phi_d, L.apex_phi_d)),
     )
@@ -712,21 +674,20 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
     lane_layout, st_layout = _layouts(cells, n_lanes, opts)
 
     def load(i):
-        """Lanes for queue entries `i` (idle where out of the queue), with their cell
-        ids, in struct-of-arrays view."""
-        L = _init_lanes_soa(cells, i, opts, qn)
+        """Lane for queue entry `i` (idle if out of the queue), with its cell id."""
+        L = _init_lane(cells, i, opts, qn)
         return eqx.tree_at(lambda l: l.cell, L, jnp.where(L.cell >= 0, ids[L.cell], -1))
 
-    def where(mask, a, b):  # lanes in struct-of-arrays view: a lane's mask its rows'
-        return jax.tree_util.tree_map(lambda x, y: jnp.where(mask, x, y), a, b)
-
     # idle lanes take the first cells of the queue
-    lanes = lane_layout.unpack_soa(pool.packed)
+    lanes = lane_layout.unpack(pool.packed)
     idle = lanes.cell < 0
     rank = jnp.cumsum(idle.astype(jnp.int32)) - 1
-    lanes = where(idle, load(jnp.where(idle, rank, -1)), lanes)
+    fresh = jax.vmap(load)(jnp.where(idle, rank, -1))
+    lanes = jax.tree_util.tree_map(
+        lambda a, b: jnp.where(idle.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+        fresh, lanes)
     head0 = jnp.minimum(jnp.sum(idle).astype(jnp.int32), qn)
-    res0 = jax.eval_shape(_result_of, jax.tree_util.tree_map(lambda a: a[..., 0], lanes))
+    res0 = jax.eval_shape(_result_of, jax.tree_util.tree_map(lambda a: a[0], lanes))
     out0 = jax.tree_util.tree_map(lambda r: jnp.zeros((F,) + r.shape, r.dtype), res0)
     fin_ids0 = jnp.full((F,), -1, jnp.int32)
     zero = jnp.asarray(0, jnp.int32)
@@ -748,17 +709,19 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         soa = (lane_layout.unpack_soa(sub_packed), st_layout.unpack_soa(st_packed))
         sub_new, fin = _event_update(sub, sub_st, soa, n_steps, opts)
         # a lane that was already done only needs to be reported and refilled
-        L_s = soa[0]
-        sub_new = where(L_s.hs.done, L_s, sub_new)
-        fin = (fin | L_s.hs.done) & valid & (L_s.cell >= 0)
-        # (the results lanes-first, as `out` holds them)
-        res = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, -1, 0),
-                                     _result_of(sub_new))
+        was_done = sub.hs.done
+        sub_new = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(was_done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            sub_new, sub)
+        fin = (fin | was_done) & valid & (sub.cell >= 0)
+        res = jax.vmap(_result_of)(sub_new)
         rank = jnp.cumsum(fin.astype(jnp.int32)) - 1
-        sub_new = where(fin, load(jnp.where(fin, head + rank, -1)), sub_new)
+        fresh = jax.vmap(load)(jnp.where(fin, head + rank, -1))
+        sub_new = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+            fresh, sub_new)
         dest = jnp.where(fin, n_fin + rank, F)
-        return (lane_layout.pack_soa(sub_new), fin, dest, jnp.where(fin, L_s.cell, -1),
-                res)
+        return lane_layout.pack(sub_new), fin, dest, jnp.where(fin, sub.cell, -1), res
 
     def no_events(sub_packed, st_packed, fs, valid, head, n_fin):
         fin = jnp.zeros_like(valid)
@@ -812,7 +775,7 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
 
     buffer0 = jnp.zeros((rk.tableau(opts.solver).stages, 10, n_lanes), jnp.float64)
     packed, out, fin_ids, n_fin, head, stats, *_ = jax.lax.while_loop(
-        cond, body, (lane_layout.pack_soa(lanes), out0, fin_ids0, zero, head0, pool.stats,
+        cond, body, (lane_layout.pack(lanes), out0, fin_ids0, zero, head0, pool.stats,
                      zero, buffer0))
     in_flight = jnp.sum(lane_layout.unpack(packed).cell >= 0).astype(jnp.int32)
     return Pool(packed, stats), Finished(fin_ids, out, n_fin, head, in_flight)
