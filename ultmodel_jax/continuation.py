@@ -51,10 +51,14 @@ def _param_map(name, params, setpoints, thresholds, section, opts):
 
 
 def _ift_tangent(Pz, z, value):
-    """`(DP, dz*/dp)` with `dz*/dp = (I - DP)^{-1} dP/dp` (implicit function theorem)."""
-    J = jax.jacfwd(Pz, argnums=0)(z, value)
-    dPdp = jax.jacfwd(Pz, argnums=1)(z, value)
-    return J, jnp.linalg.solve(jnp.eye(z.shape[0]) - J, dPdp)
+    """`(DP, dz*/dp)` with `dz*/dp = (I - DP)^{-1} dP/dp` (implicit function theorem).
+    Both Jacobians from one forward pass over `(z, p)` together (one copy of the map's
+    first-order pass in the program, not two)."""
+    n = z.shape[0]
+    D = jax.jacfwd(lambda w: Pz(w[:n], value + w[n]))(
+        jnp.concatenate([z, jnp.zeros((1,), z.dtype)]))
+    J, dPdp = D[:, :n], D[:, n]
+    return J, jnp.linalg.solve(jnp.eye(n) - J, dPdp)
 
 
 @eqx.filter_jit
