@@ -211,8 +211,7 @@ def _soa_step(lanes: Lane, opts: SolverOptions, buffer=None):
     t1 = jnp.where(running, t1, t0 + INITIAL_DT)  # idle lanes: any harmless step
     x = hs.x
     tab = rk.tableau(opts.solver)
-    if buffer is None:  # (`rk.step_in`: the pool carries the stages' buffer)
-        buffer = jnp.zeros((tab.stages,) + x.shape, x.dtype)
+    # (`rk.step_in`: the pool carries the stages' buffer; None: a fresh one)
     y1, y_err, f1, fs, buffer = jax.lax.optimization_barrier(
         rk.step_in(tab, ctl.vector_field, t0, x, t1 - t0, lanes.f0, args, buffer))
     err = _scaled_norm(x, y1, y_err, opts)

@@ -90,21 +90,18 @@ def step(tab: ERK, f, t0, y0, dt, f0, args):
     zero coefficients skipped. (Spelt instead as one sum over a zero-padded row, the
     coefficients as array elements, it differed from the unrolled step in the last
     bit in 33 of 200 random steps of a test field; the switch gave none of 200.)"""
-    n = len(tab.a)
-    buffer = jnp.zeros((n + 1,) + jnp.shape(f0), jnp.result_type(f0))
-    return _stages(tab, f, t0, y0, dt, f0, args, buffer)[:4]
+    return step_in(tab, f, t0, y0, dt, f0, args)[:4]
 
 
-def step_in(tab: ERK, f, t0, y0, dt, f0, args, buffer):
+def step_in(tab: ERK, f, t0, y0, dt, f0, args, buffer=None):
     """`step`, its stages built in `buffer` (`(stages,) + f0.shape`, e.g. the previous
     step's, carried by a loop; its contents are never read, each stage is written
-    before it is used): `(y1, y_error, f1, fs, buffer)`. The same values as `step`,
-    without filling a fresh buffer with zeros in every step."""
-    return _stages(tab, f, t0, y0, dt, f0, args, buffer)
-
-
-def _stages(tab, f, t0, y0, dt, f0, args, buffer):
+    before it is used; None: a fresh one of zeros): `(y1, y_error, f1, fs, buffer)`.
+    The same values as `step`, without filling a fresh buffer with zeros in every
+    step."""
     n = len(tab.a)
+    if buffer is None:
+        buffer = jnp.zeros((n + 1,) + jnp.shape(f0), jnp.result_type(f0))
 
     def combination(row):
         return lambda ks: _comb(y0, dt, row, [ks[j] for j in range(len(row))])
