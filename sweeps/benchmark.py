@@ -13,10 +13,13 @@ lanes, a mixed grid.
 
 prints `us_per_lane_hop` (run time / simulated hops, a hop = one step completed or the
 step a fall ended in), `jit_s`, `run_s`, `lane_efficiency`, `survivor_fraction`,
-`scipy_us_per_lane_hop` (tests/reference_model.py, DOP853 at the same rtol 1e-9 / atol
-1e-10, serial, on a subsample) and `ratio_vs_scipy`. The engine runs the sweeps'
-default, Dopri8; `--solver Tsit5 --rtol 1e-11 --atol 1e-12` runs it with another
-diffrax solver and tolerances (the SciPy reference stays at 1e-9 / 1e-10).
+`vector_field_us_per_lane_hop` (the floor: the engine's vector field alone, timed on
+all devices at once, times the engine's stage evaluations per hop; with
+`ratio_vs_vector_field`), `scipy_us_per_lane_hop` (tests/reference_model.py, DOP853
+at the same rtol 1e-9 / atol 1e-10, serial, on a subsample) and `ratio_vs_scipy`.
+The engine runs the sweeps' default, Dopri8; `--solver Tsit5 --rtol 1e-11 --atol
+1e-12` runs it with another diffrax solver and tolerances (the SciPy reference stays
+at 1e-9 / 1e-10).
 """
 
 from __future__ import annotations
@@ -40,6 +43,47 @@ PRESETS = {  # (cells per axis, steps)
 
 
 SCIPY_RTOL, SCIPY_ATOL = 1e-9, 1e-10  # the reference's tolerances (the paper's)
+
+
+def vector_field_floor(x_star, phi_star, p, s, lanes, reps=2000):
+    """Nanoseconds per lane of one evaluation of the engine's vector field, run on every
+    device at once (wall time / (reps x lanes x devices)): the model alone, the floor
+    under the engine's cost. The engine's own call (`controller.vector_field` with its
+    polynomial trig, struct-of-arrays `(10, lanes)` rows, per-lane parameters) in a
+    `fori_loop` of `reps` evaluations on states spread around the cycle's, half the
+    lanes in stance; each evaluation also adds its result into the next state (one
+    multiply-add per row, so that XLA cannot hoist the call out of the loop)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ultmodel_jax import controller, engine
+    from ultmodel_jax import events as ev
+
+    rng = np.random.default_rng(1)
+    x = np.asarray(x_star)[:, None] * (1 + 1e-3 * rng.standard_normal((10, lanes)))
+    stance = np.arange(lanes) % 2 == 0
+    per_lane = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+        lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float64), (lanes,)), tree)
+
+    def loop(x, pp, ss, phi, st):
+        args = ev.segment_args(pp, ss, phi, st, jnp.zeros(lanes, bool), None,
+                               engine.TRIG)
+        return jax.lax.fori_loop(
+            0, reps, lambda i, y: y + 1e-12 * controller.vector_field(0.0, y, args), x)
+
+    f = jax.jit(loop)
+    devs = jax.local_devices()
+    ins = [jax.device_put((jnp.asarray(x), per_lane(p), per_lane(s),
+                           jnp.full(lanes, float(phi_star)), jnp.asarray(stance)), d)
+           for d in devs]
+    jax.block_until_ready([f(*a) for a in ins])  # (compiles for each device)
+    best = np.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        jax.block_until_ready([f(*a) for a in ins])
+        best = min(best, time.perf_counter() - t)
+    return 1e9 * best / (reps * lanes * len(devs))
 
 
 def main(argv=None):
@@ -115,6 +159,16 @@ def main(argv=None):
         agree += int(steps == int(sf[i, j]))
     scipy_us = 1e6 * t_ref / max(hops, 1)
     d = st.as_dict()
+    # the floor: the vector field alone, at the engine's count of evaluations per hop
+    # (every step attempt of a running cell evaluates the tableau's stages but the
+    # first, which is the last step's last: first-same-as-last; the event polish's
+    # steps are not counted)
+    from ultmodel_jax import rk
+
+    vf_ns = vector_field_floor(x_star, phi_star, p, s, lanes)
+    attempts = d["busy_lane_iterations"] / max(d["hops"], 1)
+    evals = (rk.tableau(opts.solver).stages - 1) * attempts
+    floor_us = 1e-3 * vf_ns * evals
     out = {
         "preset": args.preset,
         "grid": [n_axis, n_axis],
@@ -136,6 +190,12 @@ def main(argv=None):
         "falls_by_result": {Result(int(c)).label: int(n) for c, n in
                             zip(*np.unique(ds.result.values, return_counts=True),
                                 strict=True)},
+        "step_attempts_per_hop": attempts,
+        "accepted_steps_per_hop": d["accepted_steps"] / max(d["hops"], 1),
+        "vector_field_ns_per_lane_eval": vf_ns,
+        "vector_field_evals_per_hop": evals,
+        "vector_field_us_per_lane_hop": floor_us,
+        "ratio_vs_vector_field": d["us_per_lane_hop"] / floor_us,
         "scipy_us_per_lane_hop": scipy_us,
         "scipy_cells": len(flat),
         "scipy_steps_agree": f"{agree}/{len(flat)}",
