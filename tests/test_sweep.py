@@ -134,7 +134,8 @@ def _identical(a, b):
 def test_cell_alone_equals_cell_in_batch(small):
     # one compiled program (the lane count): a cell gives the same bits alone, in any
     # order of the queue and whatever lane it runs in; another lane count is another
-    # program, equal to 1e-10
+    # program, equal to 1e-10 (64 lanes: the drained-pool test's pool, so that the suite
+    # compiles that program once)
     ds, _ = small
     dy, dth = float(ds.d_y_c[2]), float(ds.d_thetad[0])
     alone, _ = steps_to_fall({"d_y_c": [dy], "d_thetad": [dth]}, P, S, **KW)
@@ -142,7 +143,7 @@ def test_cell_alone_equals_cell_in_batch(small):
     sub, _ = steps_to_fall({"d_y_c": [0.0, 0.02],
                             "d_thetad": "-0.2:0.2:3"}, P, S, **KW)
     _identical(sub, ds.isel(d_y_c=[1, 2]))
-    other, _ = steps_to_fall(AXES, P, S, state=MULTI_STEP_START, n_steps=10, lanes=2)
+    other, _ = steps_to_fall(AXES, P, S, state=MULTI_STEP_START, n_steps=10, lanes=64)
     _same_cells(ds, other)
     again, _ = steps_to_fall(AXES, P, S, **KW)
     _identical(ds, again)
