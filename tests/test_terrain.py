@@ -343,14 +343,16 @@ def test_rough_survival_counts_the_runs_that_survive():
     from ultmodel_jax.uneven import pad, rough_survival
 
     p, s, x0, phi = _gait()
-    r = rough_survival(np.asarray(PRESET.z), p, s, 0.01, length=0.5, seeds=4,
-                       n_steps=N, lanes=4)
-    assert r["seeds"] == 4 and 0 <= r["survived"] <= 4
+    # (the default piece length, 0.3 m: 128 breakpoints, the engine program of the
+    # uneven atlas test, tests/test_uneven_tuning.py, compiled once in the suite)
+    r = rough_survival(np.asarray(PRESET.z), p, s, 0.01, seeds=4, n_steps=N, lanes=4)
+    assert r["seeds"] == 4 and r["breakpoints"] == 128
+    assert 0 < r["survived"] < 4  # both outcomes: some grounds survived, some not
     lo, hi = r["interval"]
     assert lo <= r["probability"] <= hi
     survived = 0
     for seed in range(4):
-        tr = pad(Terrain.rough(0.01, 0.5, seed, start=r["edge_x"], end=r["end_x"]),
+        tr = pad(Terrain.rough(0.01, r["length"], seed, start=r["edge_x"], end=r["end_x"]),
                  r["breakpoints"])
         sim = u.simulate(x0, p, s, n_steps=N, phi_d0=phi,
                          thresholds=u.Thresholds(terrain=tr))
