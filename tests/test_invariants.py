@@ -135,21 +135,26 @@ def test_hip_torque_sign_extends_the_hip():
 def test_dense_trajectory_is_continuous_and_one_program_for_runs_of_other_lengths():
     """The dense re-integration (`--dense-dt`, animations) ends every phase at the
     state the run has at its next event (the reset zeroes only the foot's velocity),
-    and runs with other numbers of phases (padded to a power of two) share one
-    compiled program."""
+    and runs with other numbers of phases (re-integrated in batches of
+    `DENSE_PHASE_BATCH`, the last padded) share one compiled program."""
     from ultmodel_jax.presets import get
     from ultmodel_jax.return_maps import apex_to_state
-    from ultmodel_jax.simulation import _dense_phases, dense_trajectory, phases
+    from ultmodel_jax.simulation import (
+        DENSE_PHASE_BATCH,
+        _dense_phases,
+        dense_trajectory,
+        phases,
+    )
 
     pr = get("upright_5.0_0.087")
     p, s = u.Params.preset("upright_5.0_0.087"), u.Setpoints(*pr.setpoint)
     x0, phi = apex_to_state(np.asarray(pr.z))
     keep = [0, 1, 2, 3, 4, 5, 6, 9]
-    sizes, programs = set(), []
-    for n in (2, 3):  # 5 and 7 phases: one batch of 8
+    sizes, programs = [], []
+    for n in (2, 5):  # 5 phases (one batch of 8) and 11 (two)
         sim = u.simulate(x0, p, s, n_steps=n, phi_d0=phi)
         ph = phases(sim)
-        sizes.add(int(2 ** np.ceil(np.log2(len(ph)))))
+        sizes.append(len(ph))
         tr = dense_trajectory(sim, p, s, dt=2e-3)
         for (_, t1, _, _, st), nxt in zip(ph[:-1], ph[1:], strict=True):
             at = np.flatnonzero((tr.stance == st)
@@ -158,5 +163,5 @@ def test_dense_trajectory_is_continuous_and_one_program_for_runs_of_other_length
                                        atol=1e-7)
         assert np.all(np.diff(tr.t) >= 0)
         programs.append(_dense_phases._cache_size())  # (this process's programs)
-    assert sizes == {8}
+    assert sizes[0] < DENSE_PHASE_BATCH < sizes[1]
     assert programs[1] == programs[0]  # the second run compiled nothing

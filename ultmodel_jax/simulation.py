@@ -276,6 +276,12 @@ def phases(sim: Simulation):
     return out
 
 
+#: `dense_trajectory` re-integrates the phases in batches of this many (one program for
+#: runs of any length) and samples each at a power of two of points, at least this many
+DENSE_PHASE_BATCH = 8
+DENSE_MIN_POINTS = 256
+
+
 @functools.partial(jax.jit, static_argnames=("opts", "n"))
 def _dense_phases(t0s, t1s, x0s, phis, stances, params, setpoints, opts, n):
     def one(t0, t1, x0, phi, stance):
@@ -315,7 +321,8 @@ def dense_trajectory(sim: Simulation, params: Params | None = None,
                           np.zeros(1), np.zeros(1))
     longest = max(p[1] - p[0] for p in ph)
     n = int(np.ceil(longest / dt)) + 1
-    n = int(2 ** np.ceil(np.log2(max(n, 2))))  # few distinct shapes -> few compiles
+    # few distinct shapes, few compiles: a power of two, at least DENSE_MIN_POINTS
+    n = int(2 ** np.ceil(np.log2(max(n, DENSE_MIN_POINTS))))
     if per_step is None:
         groups = [(list(range(len(ph))), params, setpoints)]
     else:
@@ -330,17 +337,20 @@ def dense_trajectory(sim: Simulation, params: Params | None = None,
         groups = [([j for j, e in enumerate(entry) if e == g], *per_step[g])
                   for g in sorted(set(entry))]
     parts = [None] * len(ph)
+    b = DENSE_PHASE_BATCH
     for idx, pp, ss in groups:
-        # the phases padded to a power of two with copies of the last (their results
-        # dropped): runs of other lengths share a program
-        pad = idx + [idx[-1]] * (int(2 ** np.ceil(np.log2(len(idx)))) - len(idx))
-        out = _dense_phases(jnp.asarray([ph[j][0] for j in pad]),
-                            jnp.asarray([ph[j][1] for j in pad]),
-                            jnp.asarray(np.stack([ph[j][2] for j in pad])),
-                            jnp.asarray([ph[j][3] for j in pad]),
-                            jnp.asarray([ph[j][4] for j in pad]), pp, ss, opts, n)
-        for r, j in enumerate(idx):
-            parts[j] = [np.asarray(a[r]) for a in out]
+        # the phases in batches of `b`, the last padded with copies of its last phase
+        # (their results dropped): runs of any length share one program per `n`
+        for c in range(0, len(idx), b):
+            part = idx[c:c + b]
+            pad = part + [part[-1]] * (b - len(part))
+            out = _dense_phases(jnp.asarray([ph[j][0] for j in pad]),
+                                jnp.asarray([ph[j][1] for j in pad]),
+                                jnp.asarray(np.stack([ph[j][2] for j in pad])),
+                                jnp.asarray([ph[j][3] for j in pad]),
+                                jnp.asarray([ph[j][4] for j in pad]), pp, ss, opts, n)
+            for r, j in enumerate(part):
+                parts[j] = [np.asarray(a[r]) for a in out]
     ts, ys, taus, xis = (np.stack([parts[j][q] for j in range(len(ph))])
                          for q in range(4))
     keep = []
