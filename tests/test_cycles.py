@@ -79,6 +79,14 @@ def test_ift_sensitivities_match_finite_differences(cycle):
     assert sens["dspectral_radius"] == pytest.approx(fd_rho, rel=1e-4)
     np.testing.assert_allclose(np.abs(sens["multipliers"]), np.abs(cycle.multipliers),
                                rtol=1e-9, atol=1e-12)
+    # its program depends on the parameter's name, the section and the solver options,
+    # not on the values: another cycle at another c runs the same program
+    from ultmodel_jax import cycles
+
+    n = cycles.TRACES["sensitivity"]
+    other = cycle_sensitivity(plus, "c", u.Params(c=3800.0 + h), S)
+    assert n + cycles.LOADS["sensitivity"] >= 1 and cycles.TRACES["sensitivity"] == n
+    assert np.all(np.isfinite(other["dz"]))
 
 
 STABLE_P = u.Params(c=3800.0, d_vpp=0.1)
@@ -94,10 +102,12 @@ def test_continuation_follows_a_stable_cycle():
     spectral radius goes 0.770 -> 0.720 (2.51) -> 0.867 (2.52), and the continuation
     cannot reach 2.55 (Newton fails even with 16 sub-steps: the family ends near there,
     consistent with the narrow surviving band of the steps-to-fall map)."""
+    from ultmodel_jax import cycles
     from ultmodel_jax.cycles import continue_cycle
 
     c0 = find_limit_cycle(STABLE_P, S, z0=STABLE_GUESS)
     assert c0.stable and c0.spectral_radius == pytest.approx(0.770, abs=1e-3)
+    programs = cycles.TRACES["tangent"] + cycles.LOADS["tangent"]
     line = continue_cycle(c0, "xd_c_des", [2.51, 2.52], STABLE_P, S)
     assert len(line) == 2
     for c in line:
@@ -106,6 +116,9 @@ def test_continuation_follows_a_stable_cycle():
     assert line[0].spectral_radius == pytest.approx(0.7204, abs=2e-3)
     assert line[1].spectral_radius == pytest.approx(0.8671, abs=2e-3)
     assert all(c.stable for c in line)
+    # the predictor's program (the IFT tangent) is one per parameter name: the second
+    # step, at other values, ran the first step's (none new if this process had it)
+    assert cycles.TRACES["tangent"] + cycles.LOADS["tangent"] - programs <= 1
 
 
 def test_new_values_do_not_recompile_newton(cycle):

@@ -13,12 +13,11 @@ Also reachable from `ultmodel_jax.cycles`.
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cycles import CycleResult, LimitCycle, _solve_newton, _to_cycle
+from .cycles import CycleResult, LimitCycle, _program, _solve_newton, _to_cycle
 from .params import (
     PARAM_NAMES,
     SETPOINT_NAMES,
@@ -61,14 +60,22 @@ def _ift_tangent(Pz, z, value):
     return J, jnp.linalg.solve(jnp.eye(n) - J, dPdp)
 
 
-@eqx.filter_jit
 def _sensitivity(z, value, name, params, setpoints, thresholds, section, opts):
-    Pz = _param_map(name, params, setpoints, thresholds, section, opts)
-    J, dz = _ift_tangent(Pz, z, value)
-    # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
-    dJ = jax.jvp(lambda zz, v: jax.jacfwd(Pz, argnums=0)(zz, v), (z, value),
-                 (dz, jnp.ones_like(value)))[1]
-    return J, dz, dJ
+    """`(DP, dz*/dp, dDP/dp)` at the fixed point `z`: one program per `(name, section,
+    opts)` through `cycles._program` (`cycles.TRACES["sensitivity"]`), so that a new
+    process loads it whole from the program cache instead of tracing it (about 15 s
+    on this project's machine)."""
+    def fn(zz, v, p, s, t):
+        Pz = _param_map(name, p, s, t, section, opts)
+        J, dz = _ift_tangent(Pz, zz, v)
+        # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
+        dJ = jax.jvp(lambda w, u: jax.jacfwd(Pz, argnums=0)(w, u), (zz, v),
+                     (dz, jnp.ones_like(v)))[1]
+        return J, dz, dJ
+
+    return _program("sensitivity", (name, section, opts), fn,
+                    (jnp.asarray(z, jnp.float64), jnp.asarray(value, jnp.float64), params,
+                     setpoints, thresholds))
 
 
 def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None,
@@ -107,11 +114,16 @@ def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None
             "dspectral_radius": drho}
 
 
-@eqx.filter_jit
 def _tangent(z, value, name, params, setpoints, thresholds, section, opts):
-    """IFT tangent of the fixed point, dz*/dp."""
-    Pz = _param_map(name, params, setpoints, thresholds, section, opts)
-    return _ift_tangent(Pz, z, value)[1]
+    """IFT tangent of the fixed point, dz*/dp: one program per `(name, section, opts)`
+    through `cycles._program` (`cycles.TRACES["tangent"]`; loaded whole in a new
+    process, as `_sensitivity`)."""
+    def fn(zz, v, p, s, t):
+        return _ift_tangent(_param_map(name, p, s, t, section, opts), zz, v)[1]
+
+    return _program("tangent", (name, section, opts), fn,
+                    (jnp.asarray(z, jnp.float64), jnp.asarray(value, jnp.float64), params,
+                     setpoints, thresholds))
 
 
 def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None = None,

@@ -109,7 +109,7 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
 # (docs/developer.md).
 #: how often each program was traced (in this process)
 TRACES = {"newton": 0, "multi_newton": 0, "posture": 0, "effort": 0, "speed": 0,
-          "rough_hits": 0, "tune_objective": 0}
+          "rough_hits": 0, "tune_objective": 0, "sensitivity": 0, "tangent": 0}
 #: how often each program was loaded whole from the program cache (no tracing)
 LOADS = {name: 0 for name in TRACES}
 _JITTED = {}  # (name, static configuration) -> jitted function
