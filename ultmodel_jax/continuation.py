@@ -60,22 +60,33 @@ def _ift_tangent(Pz, z, value):
     return J, jnp.linalg.solve(jnp.eye(n) - J, dPdp)
 
 
-def _sensitivity(z, value, name, params, setpoints, thresholds, section, opts):
-    """`(DP, dz*/dp, dDP/dp)` at the fixed point `z`: one program per `(name, section,
-    opts)` through `cycles._program` (`cycles.TRACES["sensitivity"]`), so that a new
-    process loads it whole from the program cache instead of tracing it (about 15 s
-    on this project's machine)."""
+def _at_parameter(label, body, z, value, name, params, setpoints, thresholds, section,
+                  opts):
+    """`body(Pz, z, value)` with `Pz` the map in `(z, p)` for parameter `name`
+    (`_param_map`): one program per `(label, name, section, opts)` through
+    `cycles._program` (`cycles.TRACES[label]`), so that a new process loads it whole
+    from the program cache instead of tracing it (the sensitivity's about 15 s on this
+    project's machine); parameter and set-point values are its arguments."""
     def fn(zz, v, p, s, t):
-        Pz = _param_map(name, p, s, t, section, opts)
-        J, dz = _ift_tangent(Pz, zz, v)
-        # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
-        dJ = jax.jvp(lambda w, u: jax.jacfwd(Pz, argnums=0)(w, u), (zz, v),
-                     (dz, jnp.ones_like(v)))[1]
-        return J, dz, dJ
+        return body(_param_map(name, p, s, t, section, opts), zz, v)
 
-    return _program("sensitivity", (name, section, opts), fn,
+    return _program(label, (name, section, opts), fn,
                     (jnp.asarray(z, jnp.float64), jnp.asarray(value, jnp.float64), params,
                      setpoints, thresholds))
+
+
+def _sensitivity_body(Pz, z, value):
+    """`(DP, dz*/dp, dDP/dp)` at the fixed point `z`."""
+    J, dz = _ift_tangent(Pz, z, value)
+    # total derivative of DP along the fixed point: d/dv DP(z*(v), v)
+    dJ = jax.jvp(lambda w, u: jax.jacfwd(Pz, argnums=0)(w, u), (z, value),
+                 (dz, jnp.ones_like(value)))[1]
+    return J, dz, dJ
+
+
+def _tangent_body(Pz, z, value):
+    """The IFT tangent of the fixed point, `dz*/dp` (the continuation's predictor)."""
+    return _ift_tangent(Pz, z, value)[1]
 
 
 def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None,
@@ -96,8 +107,8 @@ def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None
     if name not in p0:
         raise ValueError(f"unknown parameter {name!r}; allowed: {', '.join(p0)}")
     value = jnp.asarray(getattr(p0[name], name), jnp.float64)
-    J, dz, dJ = _sensitivity(jnp.asarray(cycle.z), value, name, params, setpoints,
-                             thresholds, cycle.section, opts)
+    J, dz, dJ = _at_parameter("sensitivity", _sensitivity_body, cycle.z, value, name,
+                              params, setpoints, thresholds, cycle.section, opts)
     J, dJ = np.asarray(J), np.asarray(dJ)
     lam, V = np.linalg.eig(J)
     lamL, U = np.linalg.eig(J.T)
@@ -112,18 +123,6 @@ def cycle_sensitivity(cycle: LimitCycle, name: str, params: Params | None = None
     drho = float(np.real(np.conj(lam[0]) * dlam[0]) / max(abs(lam[0]), 1e-300))
     return {"dz": np.asarray(dz), "multipliers": lam, "dmultipliers": dlam,
             "dspectral_radius": drho}
-
-
-def _tangent(z, value, name, params, setpoints, thresholds, section, opts):
-    """IFT tangent of the fixed point, dz*/dp: one program per `(name, section, opts)`
-    through `cycles._program` (`cycles.TRACES["tangent"]`; loaded whole in a new
-    process, as `_sensitivity`)."""
-    def fn(zz, v, p, s, t):
-        return _ift_tangent(_param_map(name, p, s, t, section, opts), zz, v)[1]
-
-    return _program("tangent", (name, section, opts), fn,
-                    (jnp.asarray(z, jnp.float64), jnp.asarray(value, jnp.float64), params,
-                     setpoints, thresholds))
 
 
 def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None = None,
@@ -148,8 +147,8 @@ def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None =
 
     def solve(z, v_from, v_to):
         p0, s0 = _replace(params, setpoints, name, jnp.asarray(v_from, jnp.float64))
-        dz = _tangent(z, jnp.asarray(v_from, jnp.float64), name, p0, s0, thresholds,
-                      cycle.section, opts)
+        dz = _at_parameter("tangent", _tangent_body, z, v_from, name, p0, s0, thresholds,
+                           cycle.section, opts)
         p, s = _replace(params, setpoints, name, jnp.asarray(v_to, jnp.float64))
         fp = _solve_newton(z + dz * (v_to - v_from), p, s, thresholds, cycle.section,
                            opts, tol, 30)
