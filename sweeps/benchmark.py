@@ -87,7 +87,12 @@ def vector_field_floor(x_star, phi_star, p, s, lanes, reps=2000):
 
 
 def main(argv=None):
-    from ultmodel_jax.runner import SWEEP_SOLVERS, solver_options, use_all_cpu_cores
+    from ultmodel_jax.runner import (
+        DEFAULT_LANES,
+        SWEEP_SOLVERS,
+        solver_options,
+        use_all_cpu_cores,
+    )
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", choices=PRESETS, default="small")
@@ -118,7 +123,7 @@ def main(argv=None):
 
     n_axis, n_steps = PRESETS[args.preset]
     gpu = jax.default_backend() != "cpu"
-    lanes = args.lanes or (8192 if gpu else 512)
+    lanes = args.lanes or (8192 if gpu else DEFAULT_LANES)
     p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
 
     t = time.perf_counter()
@@ -178,6 +183,8 @@ def main(argv=None):
         "us_per_lane_hop": d["us_per_lane_hop"],
         "jit_s": d["jit_s"],
         "run_s": d["run_s"],
+        "drain_jit_s": d["drain_jit_s"],  # (a drained pool's program got; not in run_s)
+        "shrinks": d["shrinks"],
         "lane_efficiency": d["lane_efficiency"],
         # the idle rest: cells waiting for the event path, and lanes without a cell
         "waiting_fraction": d["waiting_fraction"],

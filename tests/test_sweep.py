@@ -438,10 +438,10 @@ def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     monkeypatch.setattr(runner, "DRAIN_DIVISOR", 2)  # 64 lanes drain into 32
     axes = {"xd_c_des": "3.6:6:7", "l0_des": "0.06:0.1:5"}  # 35 cells
     p = u.Params.preset("tuned_5.0_0.087")
-    for name in ("DRAIN_AFTER_S", "DRAIN_READY_S"):  # never
+    for name in ("DRAIN_AFTER_S", "DRAIN_PREPARE_S"):  # never
         monkeypatch.setattr(runner, name, float("inf"))
     plain, st0 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
-    for name in ("DRAIN_AFTER_S", "DRAIN_READY_S"):  # at once
+    for name in ("DRAIN_AFTER_S", "DRAIN_PREPARE_S"):  # at once
         monkeypatch.setattr(runner, name, 0.0)
     shrunk, st1 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
     sf = plain.steps_to_fall.values
@@ -452,8 +452,27 @@ def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     assert st1.busy_lane_iterations == st0.busy_lane_iterations
     assert st1.lane_iterations < st0.lane_iterations
     assert st1.lane_efficiency > st0.lane_efficiency
-    # and the 32-lane program, now stored, is at hand: the next drain need not wait
+    # and the 32-lane program, now in this process, is at hand: the next drain takes
+    # it at once (never compiling it)
     monkeypatch.setattr(runner, "DRAIN_AFTER_S", float("inf"))
     again, st2 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
     assert st2.shrinks == 1 and st2.programs_compiled == 0
     _identical(plain, again)
+
+
+def test_fair_take_splits_the_last_cells_between_the_devices():
+    # a full queue while every device can have one; then a devices-th of what is left
+    # (rounded up), so that the devices run out of cells together
+    from ultmodel_jax.runner import fair_take
+
+    assert fair_take(4096, 2, 512) == fair_take(1024, 2, 512) == 512
+    assert fair_take(1023, 2, 512) == 512 and fair_take(1000, 2, 512) == 500
+    assert fair_take(7, 2, 512) == 4 and fair_take(1, 2, 512) == 1
+    assert fair_take(0, 2, 512) == 0 and fair_take(300, 1, 512) == 300
+    assert fair_take(100, 4, 16) == 16 and fair_take(50, 4, 16) == 13
+    # taking in turn empties the cells with every take at most a fair share
+    left, takes = 900, []
+    while left:
+        takes.append(fair_take(left, 2, 512))
+        left -= takes[-1]
+    assert takes[0] == 450 and takes == sorted(takes, reverse=True)

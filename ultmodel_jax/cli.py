@@ -982,7 +982,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "OUT.parts until it is complete, and the same command resumes")
     sw.add_argument("--force", action="store_true",
                     help="overwrite --out when it holds another sweep's result")
-    sw.add_argument("--lanes", type=int, default=512, help="lanes per device")
+    sw.add_argument("--lanes", type=int, default=256,
+                    help="lanes per device (default 256, runner.DEFAULT_LANES)")
     sw.add_argument("--chunk", type=int, default=None,
                     help="save progress every CHUNK finished cells per device (default: "
                          "every 2 %% of the grid), and at least every --save-every s")

@@ -597,6 +597,7 @@ class _Packed:
     def __init__(self, tree, moving=lambda path: True, lane_axis=0):
         leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
         self.meta, self.rows = [], {}  # (group, first row, rows, shape, dtype) per leaf
+        self.paths = [jax.tree_util.keystr(path) for path, _ in leaves]
         for path, leaf in leaves:
             shape = leaf.shape[1:] if lane_axis == 0 else leaf.shape[:-1]
             kind = "f" if leaf.dtype == jnp.float64 else "i"
@@ -640,6 +641,17 @@ class _Packed:
                 v = (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
             leaves.append(v)
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
+    def field(self, packed: dict, path: str) -> np.ndarray:
+        """One leaf, `path` as `jax.tree_util.keystr` writes it (e.g. `".cell"`), read
+        from `packed` on the host with numpy (lane axis first): no JAX operation, so
+        nothing is traced or compiled (unpacking the whole pool eagerly costs about
+        half a second of small compiles)."""
+        g, a, w, shape, dtype = self.meta[self.paths.index(path)]
+        rows = np.asarray(packed[g][a:a + w])
+        v = rows.T.reshape((rows.shape[1],) + shape)
+        return (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
 
 
 def _take_packed(packed, idx):

@@ -6,6 +6,7 @@ solver (`DEFAULT_OPTS`) and lane count (`DEFAULT_LANES`)."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import os
 import threading
@@ -96,15 +97,21 @@ class SweepStats:
 TRACES = {"pool_init": 0, "pool_advance": 0}  # how often the engine was traced
 _PROGRAMS = {}  # compiled engine programs of this process
 _PROGRAMS_LOCK = threading.Lock()
+_LAYOUTS = {}  # packed lane layouts (`PoolRunner._layout`)
 RESULT_FIELDS = ("steps", "result", "apex_x", "apex_phi_d", "t_end")
-DEFAULT_LANES = 512  # lanes per device
+DEFAULT_LANES = 256  # lanes per device: on this 2-core CPU a lane-iteration costs the
+# same with 256 as with 512 (two devices at once: 0.64 us), and half the lanes drain
+# in half the time at the end of a sweep (the full preset: lane efficiency 0.89-0.90
+# against 0.80-0.85, docs/benchmarks.md); a run's bits do not depend on it
 ITERATIONS_PER_CALL = 2048  # solver iterations per call of the compiled pool step
-DRAIN_DIVISOR = 8  # a drained pool moves into lanes // 8 lanes (64 of the default 512)
-DRAIN_AFTER_S = 2.0  # s a device's pool has drained (queue empty) before it shrinks,
-DRAIN_READY_S = 1.0  # or this long where the smaller pool's program is at hand (this
-# process, the program cache). Compiling that program costs about as much as the
-# pool's own (once per machine), loading it about a second: a short drain would pay
-# neither back (the default sweep's drains in well under a second).
+DRAIN_DIVISOR = 8  # a drained pool moves into lanes // 8 lanes (32 of the default 256)
+DRAIN_AFTER_S = 2.0  # s a device's pool has drained (queue empty) before it shrinks
+# where the smaller pool's program has to be compiled (about as long as the pool's own,
+# once per machine: a short drain would not pay it back; the default sweep's drains in
+# well under a second)
+DRAIN_PREPARE_S = 0.25  # s of draining after which a helper thread gets that program
+# where it is at hand (this process, the program cache: about 0.3 s to load) and the
+# lane layout (about 0.5 s of tracing); the pool shrinks as soon as both are there
 DRAIN_ITERATIONS = 256  # solver iterations per call while a pool drains, before it shrinks
 
 
@@ -119,6 +126,16 @@ def drain_lanes(lanes: int) -> int | None:
     return small
 
 
+def fair_take(remaining: int, devices: int, queue: int) -> int:
+    """How many of the `remaining` pending cells a device loads into its queue of
+    `queue` cells before a call: a full queue while every device can have one, then
+    a `devices`-th of what is left (at least one), so that the devices run out
+    of cells at about the same time."""
+    if remaining >= devices * queue:
+        return queue
+    return min(remaining, max(1, -(-remaining // devices)))
+
+
 class PoolRunner:
     """Runs cells on every local device, each device a persistent lane pool
     (`engine.pool_advance`) fed from one shared queue of pending cells.
@@ -131,8 +148,9 @@ class PoolRunner:
     `iterations` solver iterations per call, and reports the runs that finished; the
     lanes never drain between queues, only at the end of all the work. There, once the
     queue is empty and a device's runs in flight fit into `drain_lanes(lanes)` lanes
-    (an eighth), they move into a pool of that size, after `DRAIN_AFTER_S` of
-    draining (`DRAIN_READY_S` where its program is in the program cache): the last
+    (an eighth), they move into a pool of that size: as soon as its program is
+    loaded, got by a helper thread while the pool drains, where it is in the program
+    cache; else compiled after `DRAIN_AFTER_S` of draining. The last
     long runs no longer pay for a pool of idle lanes (a run's bits do not depend on
     the lane count from 16 lanes up; `stats.shrinks`). (A `shard_map`
     over the devices would be the one-program way, but optimistix's root finder does
@@ -186,12 +204,34 @@ class PoolRunner:
                 stats.programs_compiled += 2 - l1 - l2
         return init, adv
 
+    def _layout_key(self, q):
+        return (self.lanes, self.opts, str(jax.tree_util.tree_structure(q)),
+                tuple(np.shape(a) for a in jax.tree_util.tree_leaves(q)))
+
+    def _layout(self, q) -> engine._Packed:
+        """The packed layout of this runner's pools (`engine.lane_layout`; traced once
+        per process and configuration, not at every shrink: about 0.5 s)."""
+        key = self._layout_key(q)
+        with _PROGRAMS_LOCK:
+            layout = _LAYOUTS.get(key)
+        if layout is None:
+            layout = engine.lane_layout(q.cells, self.lanes, self.opts)
+            with _PROGRAMS_LOCK:
+                _LAYOUTS[key] = layout
+        return layout
+
     def _drain_key(self, q, dev, small):
         return ("drain", small, self.queue, self.opts, dev.id,
                 str(jax.tree_util.tree_structure(q)))
 
     def _drain_extra(self, small):
         return {"lanes": small, "queue": self.queue, "opts": repr(self.opts.describe())}
+
+    def _in_memory(self, q, dev, small) -> bool:
+        """Whether the small pool's program and the lane layout are in this process."""
+        with _PROGRAMS_LOCK:
+            return (self._drain_key(q, dev, small) in _PROGRAMS
+                    and self._layout_key(q) in _LAYOUTS)
 
     def _drain_ready(self, pool, q, n, it, dev, small) -> bool:
         """Whether the program of a pool of `small` lanes is at hand without compiling:
@@ -207,18 +247,10 @@ class PoolRunner:
         return compile_cache.stored("pool_advance", (shapes, q, n, it), dev,
                                     self._drain_extra(small))
 
-    def _shrink(self, pool, q, n, it, dev, stats, small):
-        """`(pool, advance)`: the runs in flight of `pool` (at most `small`) moved into
-        a pool of `small` lanes (in lane order, then idle lanes), and its compiled
-        advance program (from this process, the program cache, or compiled)."""
-        layout = engine.lane_layout(q.cells, self.lanes, self.opts)
-        cell = np.asarray(layout.unpack(pool.packed).cell)
-        order = np.argsort(cell < 0, kind="stable")[:small]
-        if np.sum(cell >= 0) > small:
-            raise AssertionError("a pool shrinks only when its runs fit")
-        packed = {g: jax.device_put(np.asarray(m)[:, order], dev)
-                  for g, m in pool.packed.items()}
-        pool = engine.Pool(packed, pool.stats)
+    def _drain_program(self, pool, q, n, it, dev, stats, small):
+        """The compiled advance program of a pool of `small` lanes (`pool`: one, or an
+        example of its shapes on `dev`): from this process, the program cache, or
+        compiled."""
         key = self._drain_key(q, dev, small)
         with _PROGRAMS_LOCK:
             adv = _PROGRAMS.get(key)
@@ -230,6 +262,31 @@ class PoolRunner:
                 _PROGRAMS[key] = adv
                 stats.programs_loaded += loaded
                 stats.programs_compiled += 1 - loaded
+        return adv
+
+    def _prepare_drain(self, pool, q, n, it, dev, stats, small):
+        """What a shrink into `small` lanes needs, got ahead of it (in a helper thread,
+        while the pool drains): the lane layout and the small pool's program."""
+        self._layout(q)
+        example = engine.Pool(
+            {g: jax.device_put(np.zeros((m.shape[0], small), m.dtype), dev)
+             for g, m in pool.packed.items()}, pool.stats)
+        return self._drain_program(example, q, n, it, dev, stats, small)
+
+    def _shrink(self, pool, q, n, it, dev, stats, small, adv=None):
+        """`(pool, advance)`: the runs in flight of `pool` (at most `small`) moved into
+        a pool of `small` lanes (in lane order, then idle lanes), and its compiled
+        advance program (`adv`, or from this process, the program cache, or
+        compiled)."""
+        cell = self._layout(q).field(pool.packed, ".cell")
+        order = np.argsort(cell < 0, kind="stable")[:small]
+        if np.sum(cell >= 0) > small:
+            raise AssertionError("a pool shrinks only when its runs fit")
+        packed = {g: jax.device_put(np.asarray(m)[:, order], dev)
+                  for g, m in pool.packed.items()}
+        pool = engine.Pool(packed, pool.stats)
+        if adv is None:
+            adv = self._drain_program(pool, q, n, it, dev, stats, small)
         return pool, adv
 
     def run(self, build, ids: np.ndarray, n_steps: int, report, stop, stats: SweepStats,
@@ -243,7 +300,12 @@ class PoolRunner:
 
         ids = np.asarray(ids, np.int64)
         # each device's share, cells interleaved (balanced), popped from the end; a
-        # device whose share is used up takes cells from the largest other share
+        # device whose share is used up takes cells from the largest other share.
+        # Before each call a device gives back the cells its queue did not load and
+        # takes at most a fair share of what is left (`fair_take`), so that near the
+        # end no device sits on cells another could run: the devices run out of cells
+        # together (measured on the benchmark's full preset: one device ended up to
+        # 2 s before the other when each kept a full queue)
         pending = [list(ids[d::self.nd][::-1]) for d in range(self.nd)]
         lock = threading.Lock()
         compiled = threading.Barrier(self.nd, action=on_compiled)
@@ -260,6 +322,7 @@ class PoolRunner:
 
         def worker(dev):
             own = pending[self.devices.index(dev)]
+            helper = None
             try:
                 t = time.perf_counter()
                 q = jax.device_put(build_queue([]), dev)
@@ -272,32 +335,49 @@ class PoolRunner:
                 with lock:
                     stats.jit_s = max(stats.jit_s, time.perf_counter() - t)
                 compiled.wait()
-                local, in_flight = [], 0
+                local, in_flight, prep, ready = [], 0, None, False
                 lanes, lane_its, its0 = self.lanes, 0, 0  # (lane-iterations so far)
                 small, dry_since = drain_lanes(self.lanes), None
                 while not stop.is_set():
                     with lock:
-                        while len(local) < Q:
+                        own.extend(local[::-1])  # (popped again in the same order)
+                        local = []
+                        take = fair_take(sum(map(len, pending)), self.nd, Q)
+                        while len(local) < take:
                             src = own if own else max(pending, key=len)
-                            if not src:
-                                break
                             local.append(src.pop())
                         more = any(pending)
                     if not local and in_flight == 0:
                         break
                     if not local and not more and small is not None:
-                        # the queue is empty: the pool drains. Once it has drained
-                        # for DRAIN_AFTER_S and its runs fit, they move into a pool
-                        # of `small` lanes (a run's bits do not depend on it)
+                        # the queue is empty: the pool drains. Its runs move into a
+                        # pool of `small` lanes (a run's bits do not depend on it)
+                        # once they fit: as soon as the small pool's program is
+                        # loaded (where it is at hand, it is got in a helper thread
+                        # after DRAIN_PREPARE_S of draining), else (compiled here)
+                        # after DRAIN_AFTER_S
+                        now = time.perf_counter()
                         if dry_since is None:
-                            dry_since = time.perf_counter()
-                            wait = (DRAIN_READY_S
-                                    if self._drain_ready(pool, q, n, it, dev, small)
-                                    else DRAIN_AFTER_S)
-                        if (in_flight <= small
-                                and time.perf_counter() - dry_since >= wait):
+                            dry_since = now
+                            ready = self._drain_ready(pool, q, n, it, dev, small)
+                        if (ready and prep is None
+                                and now - dry_since >= DRAIN_PREPARE_S):
+                            if self._in_memory(q, dev, small):  # (nothing to wait for)
+                                prep = concurrent.futures.Future()
+                                prep.set_result(self._prepare_drain(
+                                    pool, q, n, it, dev, stats, small))
+                            else:
+                                helper = concurrent.futures.ThreadPoolExecutor(
+                                    1, thread_name_prefix="ultmodel-drain")
+                                prep = helper.submit(self._prepare_drain, pool, q, n,
+                                                     it, dev, stats, small)
+                        if in_flight <= small and (
+                                prep.done() if prep is not None
+                                else not ready and now - dry_since >= DRAIN_AFTER_S):
                             t0 = time.perf_counter()
-                            pool, adv = self._shrink(pool, q, n, it, dev, stats, small)
+                            pool, adv = self._shrink(
+                                pool, q, n, it, dev, stats, small,
+                                None if prep is None else prep.result())
                             with lock:
                                 stats.drain_jit_s = max(stats.drain_jit_s,
                                                         time.perf_counter() - t0)
@@ -328,6 +408,9 @@ class PoolRunner:
             except BaseException as e:  # reported to the caller's thread
                 errors.put(e)
                 compiled.abort()
+            finally:
+                if helper is not None:  # (a shrink not needed after all ends alone)
+                    helper.shutdown(wait=False)
 
         threads = [threading.Thread(target=worker, args=(d,), daemon=True,
                                     name=f"ultmodel-pool-{d.id}") for d in self.devices]
