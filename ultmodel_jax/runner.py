@@ -99,10 +99,11 @@ _PROGRAMS = {}  # compiled engine programs of this process
 _PROGRAMS_LOCK = threading.Lock()
 _LAYOUTS = {}  # packed lane layouts (`PoolRunner._layout`)
 RESULT_FIELDS = ("steps", "result", "apex_x", "apex_phi_d", "t_end")
-DEFAULT_LANES = 256  # lanes per device: on this 2-core CPU a lane-iteration costs the
-# same with 256 as with 512 (two devices at once: 0.64 us), and half the lanes drain
-# in half the time at the end of a sweep (the full preset: lane efficiency 0.89-0.90
-# against 0.80-0.85, docs/benchmarks.md); a run's bits do not depend on it
+DEFAULT_LANES = 256  # lanes per device: on this 2-core CPU a lane-iteration costs about
+# as much with 256 as with 512 (0-10 % more, sweeps/lane_cost.py), and half the lanes
+# drain in half the time at the end of a sweep (the full preset: wall time 0.89x,
+# lane efficiency 0.90-0.92 against 0.87, sweeps/drain_ab.py); a run's bits do not
+# depend on it
 ITERATIONS_PER_CALL = 2048  # solver iterations per call of the compiled pool step
 DRAIN_DIVISOR = 8  # a drained pool moves into lanes // 8 lanes (32 of the default 256)
 DRAIN_AFTER_S = 2.0  # s a device's pool has drained (queue empty) before it shrinks
