@@ -1,19 +1,22 @@
 """Paired A/B of the sweep engine's pool program: `ultmodel_jax/engine.py` at a baseline
 commit against this checkout's, in one process, alternating.
 
-    python sweeps/engine_ab.py --baseline HEAD [--pairs 30] [--iterations 1000] [--json]
+    python sweeps/engine_ab.py --baseline HEAD [--pairs 30] [--iterations 1000]
+        [--lanes 256] [--json]
 
 This project's machine drifts in speed within minutes (the full benchmark's figure
 moved by 15 % between two runs of the same code), which hides a change of a few
 percent. So both versions' pool programs are compiled in one process, on one CPU
 device, and run one right after the other, `--pairs` times, each run `--iterations`
 solver iterations of `pool_advance` over the benchmark's basin map (4 096 random
-offsets around its stable cycle, 512 lanes, Dopri8 at rtol 1e-9 / atol 1e-10); the
+offsets around its stable cycle, `--lanes` lanes (default: the sweeps' default,
+`runner.DEFAULT_LANES`), Dopri8 at rtol 1e-9 / atol 1e-10); the
 ratio of each pair (this checkout / baseline) is robust to the slow drift. Prints
-the median ratio and its quartiles, and whether the two pools' states after the first
-run are bit for bit the same. Only `engine.py` comes from the baseline (run as a
-module of this checkout's package): the rest of the package is this checkout's, so
-this compares changes to the engine module alone.
+the median ratio and its quartiles (per iteration, and per accepted step, the figure
+to read where the versions handle events at other times), and whether the two
+pools' states after the first run are bit for bit the same. Only `engine.py` comes
+from the baseline (run as a module of this checkout's package): the rest of the
+package is this checkout's, so this compares changes to the engine module alone.
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ def main(argv=None):
     ap.add_argument("--baseline", default="HEAD", help="git commit of the baseline engine")
     ap.add_argument("--pairs", type=int, default=30)
     ap.add_argument("--iterations", type=int, default=1000)
+    ap.add_argument("--lanes", type=int, default=None,
+                    help="lanes (default: runner.DEFAULT_LANES)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1 "
@@ -66,7 +71,9 @@ def main(argv=None):
     p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
     fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
     x_star, phi = apex_to_state(fp.z)
-    m, lanes = 4096, 512
+    from ultmodel_jax.runner import DEFAULT_LANES
+
+    m, lanes = 4096, args.lanes or DEFAULT_LANES
     rng = np.random.default_rng(0)
     x0 = np.tile(np.asarray(x_star), (m, 1))
     x0[:, 1] += rng.uniform(-0.04, 0.04, m)
@@ -86,7 +93,7 @@ def main(argv=None):
             q = E.Queue(c, jnp.arange(m, dtype=jnp.int32), jnp.asarray(m, jnp.int32),
                         jnp.asarray(False))
             pool, fin = E.pool_advance(pool, q, 100, args.iterations, opts)
-            return pool.packed, fin.n
+            return pool.packed, fin.n, pool.stats.accepted_steps
 
         return jax.jit(run), cells
 
@@ -105,6 +112,10 @@ def main(argv=None):
             ts.append(time.perf_counter() - t)
     t_base, t_this = np.array(t_base), np.array(t_this)
     r = t_this / t_base
+    # per accepted step: the figure where the versions handle events at other times
+    # (other event slots: the pools' states then differ after a fixed iteration count)
+    acc = (int(out0[2]), int(out1[2]))
+    r_acc = r * acc[0] / acc[1]
     out = {
         "baseline": args.baseline,
         "pairs": args.pairs,
@@ -117,6 +128,9 @@ def main(argv=None):
         "ratio_q75": float(np.quantile(r, 0.75)),
         "us_per_iteration_baseline": float(1e6 * np.median(t_base) / args.iterations),
         "us_per_iteration_this": float(1e6 * np.median(t_this) / args.iterations),
+        "accepted_steps_baseline": acc[0],
+        "accepted_steps_this": acc[1],
+        "per_accepted_step_ratio_median": float(np.median(r_acc)),
         "compile_and_first_runs_s": compile_s,
     }
     if args.json:

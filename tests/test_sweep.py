@@ -424,6 +424,8 @@ def test_a_pool_drains_only_into_lane_counts_whose_bits_match():
 
     assert engine.default_event_slots(16, DEFAULT_OPTS)[0] == engine.MIN_EVENT_SLOTS == 16
     assert engine.default_event_slots(512, DEFAULT_OPTS)[0] == 128
+    assert engine.default_event_slots(256, DEFAULT_OPTS)[0] == 128
+    assert engine.default_event_slots(8192, DEFAULT_OPTS)[0] == 2048
     assert runner.drain_lanes(512) == 64 and runner.drain_lanes(128) == 16
     for lanes in (64, 96, 100, 8):  # 8 lanes (fewer than 16), or not a multiple of 64
         assert runner.drain_lanes(lanes) is None

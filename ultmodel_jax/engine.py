@@ -553,11 +553,14 @@ def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
     """`(event_slots, event_batch)` for `n_lanes` lanes, defaults filled in.
 
     A high-order solver takes longer steps, so more lanes cross an event per
-    iteration: with `Dopri8` (14 stages) the slots default to a quarter of the lanes
-    and the batch to half the slots; with `Tsit5`-sized tableaus (7 stages) to
-    `n_lanes // 32` and three quarters. Measured on the benchmark's basin map (2048
-    cells, 512 lanes, one CPU device): Dopri8 258-269 us per lane-hop with 128 or 256
-    slots, 292 with 64, 439 with 16; Tsit5 587 with 16 slots, 700 with 64.
+    iteration: with `Dopri8` (14 stages) the slots default to half the lanes up to
+    128, a quarter from 512 lanes up, and the batch to half the slots; with `Tsit5`-sized
+    tableaus (7 stages) to `n_lanes // 32` and three quarters. Measured on the
+    benchmark's basin map (2048 cells, 512 lanes, one CPU device): Dopri8 258-269 us
+    per lane-hop with 128 or 256 slots, 292 with 64, 439 with 16; Tsit5 587 with 16
+    slots, 700 with 64. With 256 lanes (4096 cells, 2000 iterations, one device,
+    alternating, 6 rounds; two runs): 128 slots took 0.85 and 0.90 of the time per
+    accepted step of 64 slots (the quarter), 256 slots 1.24, 32 slots 1.03.
 
     The slots are at least `MIN_EVENT_SLOTS` (16), so that a run's bits do not depend
     on the lane count (from 16 lanes up): on an AVX-512 CPU, 8 or 12 slots took other
@@ -566,7 +569,8 @@ def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
     steps; with 16 slots 16, 32, 64 and 512 lanes gave the same bits)."""
     high = rk.tableau(opts.solver).stages > 7
     if event_slots is None:
-        event_slots = max(MIN_EVENT_SLOTS, n_lanes // (4 if high else 32))
+        event_slots = max(MIN_EVENT_SLOTS, (max(min(128, n_lanes // 2), n_lanes // 4)
+                                            if high else n_lanes // 32))
     e = max(1, min(n_lanes, int(event_slots)))
     if event_batch is None:
         event_batch = e // 2 if high else (3 * e) // 4
