@@ -558,9 +558,10 @@ def default_event_slots(n_lanes: int, opts: SolverOptions, event_slots=None,
     tableaus (7 stages) to `n_lanes // 32` and three quarters. Measured on the
     benchmark's basin map (2048 cells, 512 lanes, one CPU device): Dopri8 258-269 us
     per lane-hop with 128 or 256 slots, 292 with 64, 439 with 16; Tsit5 587 with 16
-    slots, 700 with 64. With 256 lanes (4096 cells, 2000 iterations, one device,
-    alternating, 6 rounds; two runs): 128 slots took 0.85 and 0.90 of the time per
-    accepted step of 64 slots (the quarter), 256 slots 1.24, 32 slots 1.03.
+    slots, 700 with 64. With 256 lanes (`sweeps/event_slots_ab.py`: 4096 cells, 2000
+    iterations, one device, alternating): 128 slots took 0.85-0.94 of the time per
+    accepted step of 64 slots (the quarter; four runs), 256 slots 1.24, 32 slots
+    1.03.
 
     The slots are at least `MIN_EVENT_SLOTS` (16), so that a run's bits do not depend
     on the lane count (from 16 lanes up): on an AVX-512 CPU, 8 or 12 slots took other

@@ -1,0 +1,85 @@
+"""The event path's slots and batch (`engine.default_event_slots`) against each other:
+the pool's program with each `(slots, batch)` compiled side by side on one CPU device
+and run alternating, each run `--iterations` solver iterations from the start over the
+benchmark's basin map (4096 random offsets around its stable cycle, Dopri8 at rtol
+1e-9 / atol 1e-10), `--lanes` lanes.
+
+    python sweeps/event_slots_ab.py 64,32 128,64 96,48 [--lanes 256] [--rounds 6]
+
+Prints, per variant, the time per accepted step (the variants handle events at other
+times, so a fixed iteration count does other work) and its median ratio to the first
+variant's."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("variants", nargs="+", help="SLOTS,BATCH")
+    ap.add_argument("--lanes", type=int, default=None,
+                    help="lanes (default: runner.DEFAULT_LANES)")
+    ap.add_argument("--iterations", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=6)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1 "
+                                       "--xla_cpu_prefer_vector_width=512")
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import ultmodel_jax as u
+    from ultmodel_jax import engine
+    from ultmodel_jax.cycles import newton_fixed_point
+    from ultmodel_jax.params import Thresholds
+    from ultmodel_jax.return_maps import apex_to_state
+    from ultmodel_jax.runner import DEFAULT_LANES, solver_options
+    from ultmodel_jax.starts import STABLE_GUESS
+
+    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
+    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
+    x_star, phi = apex_to_state(fp.z)
+    m, lanes = 4096, args.lanes or DEFAULT_LANES
+    rng = np.random.default_rng(0)
+    x0 = np.tile(np.asarray(x_star), (m, 1))
+    x0[:, 1] += rng.uniform(-0.04, 0.04, m)
+    x0[:, 5] += rng.uniform(-0.4, 0.4, m)
+    opts = solver_options("Dopri8", 1e-9, 1e-10)
+
+    def rows(tree):
+        return jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(jnp.asarray(a), (m,) + jnp.shape(a)), tree)
+
+    cells = engine.Cells(rows(p), rows(s), rows(Thresholds()), jnp.asarray(x0),
+                         jnp.full((m,), float(phi)), jnp.ones((m,), bool))
+    variants = [tuple(int(x) for x in v.split(",")) for v in args.variants]
+    programs = {}
+    for e, b in variants:
+        def run(c, e=e, b=b):
+            pool = engine.pool_init(c, lanes, opts, e, b)
+            q = engine.Queue(c, jnp.arange(m, dtype=jnp.int32),
+                             jnp.asarray(m, jnp.int32), jnp.asarray(False))
+            pool, _ = engine.pool_advance(pool, q, 100, args.iterations, opts, e, b)
+            return pool.stats.accepted_steps
+
+        programs[(e, b)] = jax.jit(run)
+        jax.block_until_ready(programs[(e, b)](cells))  # (compiles)
+    us = {v: [] for v in variants}
+    for r in range(args.rounds):
+        for v in (variants if r % 2 == 0 else variants[::-1]):
+            t = time.perf_counter()
+            acc = int(jax.block_until_ready(programs[v](cells)))
+            us[v].append(1e6 * (time.perf_counter() - t) / acc)
+    first = np.array(us[variants[0]])
+    for v in variants:
+        a = np.array(us[v])
+        print(f"slots {v[0]:4d} batch {v[1]:4d}  us per accepted step {np.median(a):.3f} "
+              f"({a.min():.3f}-{a.max():.3f})  ratio to the first "
+              f"{np.median(a / first):.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
