@@ -460,6 +460,15 @@ def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     again, st2 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
     assert st2.shrinks == 1 and st2.programs_compiled == 0
     _identical(plain, again)
+    # a shrink that cannot be prepared is skipped: the pool drains unshrunk
+
+    def broken(*_):
+        raise RuntimeError("no program")
+
+    monkeypatch.setattr(runner.PoolRunner, "_prepare_drain", broken)
+    unshrunk, st3 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
+    assert st3.shrinks == 0
+    _identical(plain, unshrunk)
 
 
 def test_fair_take_splits_the_last_cells_between_the_devices():

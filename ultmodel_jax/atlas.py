@@ -52,6 +52,7 @@ from .params import Params, Setpoints, Thresholds, as_dict, validate
 from .perturbation import BASIN_BOX, BASIN_POINTS, DROP_POINTS, DROP_ROUNDS, MAX_DROP
 from .posture import PostureBand
 from .return_maps import SECTIONS
+from .runner import DEFAULT_LANES
 from .solver import SolverOptions
 
 #: why a cell has no certified gait (CF flag_values / flag_meanings of `status`)
@@ -98,8 +99,9 @@ class AtlasSpec:
     max_starts: int = 2  # neighbours tried per cell
     subdivisions: int = 3  # steps from a neighbour's set-point when one step fails
     basin_points: int = BASIN_POINTS  # per axis of the basin box (perturbation.BASIN_BOX)
-    basin_lanes: int = 512  # sweep-engine lanes per device for the basin, max_drop
-    # and the screen (the sweeps' default: their programs; results do not depend on it)
+    basin_lanes: int = DEFAULT_LANES  # sweep-engine lanes per device for the basin,
+    # max_drop and the screen (the sweeps' default: their programs; results do not
+    # depend on it)
     opts: SolverOptions = dataclasses.field(default_factory=SolverOptions)
     # uneven ground (docs/uneven.md) for the certified cells: max_step_down/up and
     # rough_survival at `rough_sigma` m over `rough_seeds` grounds (off by default)

@@ -1046,8 +1046,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where continuation fails, screen N gain sets globally (the "
                          "screen of `tune`, 12000 there) and tune from the best; then "
                          "continue from what it certifies (default 0: off)")
-    at.add_argument("--basin-lanes", type=int, default=512,
-                    help="sweep-engine lanes per device for the basin run (default 512, "
+    at.add_argument("--basin-lanes", type=int, default=256,
+                    help="sweep-engine lanes per device for the basin run (default 256, "
                          "the sweep's; results do not depend on it)")
     at.add_argument("--workers", type=int, default=None, metavar="N",
                     help="worker processes that solve a wave's cells at once (default: "

@@ -365,14 +365,20 @@ class PoolRunner:
                                 and now - dry_since >= DRAIN_PREPARE_S):
                             if self._in_memory(q, dev, small):  # (nothing to wait for)
                                 prep = concurrent.futures.Future()
-                                prep.set_result(self._prepare_drain(
-                                    pool, q, n, it, dev, stats, small))
+                                try:
+                                    prep.set_result(self._prepare_drain(
+                                        pool, q, n, it, dev, stats, small))
+                                except Exception as e:  # noqa: BLE001 (no shrink)
+                                    prep.set_exception(e)
                             else:
                                 helper = concurrent.futures.ThreadPoolExecutor(
                                     1, thread_name_prefix="ultmodel-drain")
                                 prep = helper.submit(self._prepare_drain, pool, q, n,
                                                      it, dev, stats, small)
-                        if in_flight <= small and (
+                        if (prep is not None and prep.done()
+                                and prep.exception() is not None):
+                            small = None  # (the pool drains unshrunk: no result lost)
+                        elif in_flight <= small and (
                                 prep.done() if prep is not None
                                 else not ready and now - dry_since >= DRAIN_AFTER_S):
                             t0 = time.perf_counter()

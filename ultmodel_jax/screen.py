@@ -47,6 +47,7 @@ from .params import (
 from .posture import POSTURE_SCALE, PostureBand, cycle_posture, violation
 from .results import Result
 from .return_maps import to_section
+from .runner import DEFAULT_LANES
 from .simulation import default_phi_d
 from .solver import SolverOptions
 from .starts import upright_state
@@ -167,7 +168,8 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
                  names: Sequence[str] | None = None,
                  box: dict | None = None, n_samples: int = 12000,
                  start_speeds: Sequence[float] = (0.7, 0.85, 1.0, 1.15), seed: int = 0,
-                 n_steps: int = 100, lanes: int = 512, opts: SolverOptions | None = None,
+                 n_steps: int = 100, lanes: int = DEFAULT_LANES,
+                 opts: SolverOptions | None = None,
                  devices=None, progress: bool = False) -> Screen:
     """Screen `n_samples` gain sets of `box` (default `DEFAULT_BOX` restricted to
     `names`, default all of it) at the set-points, `len(start_speeds)` upright starts
@@ -312,7 +314,8 @@ def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds
                     n_samples: int = 12000, box: dict | None = None, seed: int = 0,
                     candidates: int = 5, check_steps: int = 100,
                     perturbation: float = 0.075, target_radius: float = 0.9,
-                    progress: bool = False, tune_progress=None, log=None, lanes: int = 512,
+                    progress: bool = False, tune_progress=None, log=None,
+                    lanes: int = DEFAULT_LANES,
                     posture_slack: float = POSTURE_SLACK, **tune_kw):
     """Screen the gains (`screen_gains` over `box`, default `DEFAULT_BOX` for the
     screenable names in `gains`), find the survivors' cycles (`screen_cycles`), rank
