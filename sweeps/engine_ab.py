@@ -44,6 +44,42 @@ def _baseline_module(commit: str):
     return mod
 
 
+CELLS = 4096  # the A/B workload's cells
+
+
+def random_cells(E, m: int = CELLS):
+    """The A/B workload: `m` random start offsets (initial height +-0.04 m, forward
+    speed +-0.4 m/s; seed 0) around the benchmark's stable cycle (docs/cycles.md), as
+    `E.Cells` of the engine module `E`, with the solver options (Dopri8 at rtol 1e-9 /
+    atol 1e-10). Shared by `sweeps/event_slots_ab.py`."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import ultmodel_jax as u
+    from ultmodel_jax.cycles import newton_fixed_point
+    from ultmodel_jax.params import Thresholds
+    from ultmodel_jax.return_maps import apex_to_state
+    from ultmodel_jax.runner import solver_options
+    from ultmodel_jax.starts import STABLE_GUESS
+
+    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
+    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
+    x_star, phi = apex_to_state(fp.z)
+    rng = np.random.default_rng(0)
+    x0 = np.tile(np.asarray(x_star), (m, 1))
+    x0[:, 1] += rng.uniform(-0.04, 0.04, m)
+    x0[:, 5] += rng.uniform(-0.4, 0.4, m)
+
+    def rows(tree):
+        return jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(jnp.asarray(a), (m,) + jnp.shape(a)), tree)
+
+    cells = E.Cells(rows(p), rows(s), rows(Thresholds()), jnp.asarray(x0),
+                    jnp.full((m,), float(phi)), jnp.ones((m,), bool))
+    return cells, solver_options("Dopri8", 1e-9, 1e-10)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--baseline", default="HEAD", help="git commit of the baseline engine")
@@ -59,34 +95,14 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    import ultmodel_jax as u
     from ultmodel_jax import engine
-    from ultmodel_jax.cycles import newton_fixed_point
-    from ultmodel_jax.params import Thresholds
-    from ultmodel_jax.return_maps import apex_to_state
-    from ultmodel_jax.runner import solver_options
-    from ultmodel_jax.starts import STABLE_GUESS
-
-    base = _baseline_module(args.baseline)
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
-    x_star, phi = apex_to_state(fp.z)
     from ultmodel_jax.runner import DEFAULT_LANES
 
-    m, lanes = 4096, args.lanes or DEFAULT_LANES
-    rng = np.random.default_rng(0)
-    x0 = np.tile(np.asarray(x_star), (m, 1))
-    x0[:, 1] += rng.uniform(-0.04, 0.04, m)
-    x0[:, 5] += rng.uniform(-0.4, 0.4, m)
-    opts = solver_options("Dopri8", 1e-9, 1e-10)
+    base = _baseline_module(args.baseline)
+    m, lanes = CELLS, args.lanes or DEFAULT_LANES
 
     def program(E):
-        def rows(tree):
-            return jax.tree_util.tree_map(
-                lambda a: jnp.broadcast_to(jnp.asarray(a), (m,) + jnp.shape(a)), tree)
-
-        cells = E.Cells(rows(p), rows(s), rows(Thresholds()), jnp.asarray(x0),
-                        jnp.full((m,), float(phi)), jnp.ones((m,), bool))
+        cells, opts = random_cells(E)
 
         def run(c):
             pool = E.pool_init(c, lanes, opts)

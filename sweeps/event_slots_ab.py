@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 
@@ -31,30 +32,14 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    import ultmodel_jax as u
     from ultmodel_jax import engine
-    from ultmodel_jax.cycles import newton_fixed_point
-    from ultmodel_jax.params import Thresholds
-    from ultmodel_jax.return_maps import apex_to_state
-    from ultmodel_jax.runner import DEFAULT_LANES, solver_options
-    from ultmodel_jax.starts import STABLE_GUESS
+    from ultmodel_jax.runner import DEFAULT_LANES
 
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
-    x_star, phi = apex_to_state(fp.z)
-    m, lanes = 4096, args.lanes or DEFAULT_LANES
-    rng = np.random.default_rng(0)
-    x0 = np.tile(np.asarray(x_star), (m, 1))
-    x0[:, 1] += rng.uniform(-0.04, 0.04, m)
-    x0[:, 5] += rng.uniform(-0.4, 0.4, m)
-    opts = solver_options("Dopri8", 1e-9, 1e-10)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from engine_ab import CELLS, random_cells
 
-    def rows(tree):
-        return jax.tree_util.tree_map(
-            lambda a: jnp.broadcast_to(jnp.asarray(a), (m,) + jnp.shape(a)), tree)
-
-    cells = engine.Cells(rows(p), rows(s), rows(Thresholds()), jnp.asarray(x0),
-                         jnp.full((m,), float(phi)), jnp.ones((m,), bool))
+    m, lanes = CELLS, args.lanes or DEFAULT_LANES
+    cells, opts = random_cells(engine)
     variants = [tuple(int(x) for x in v.split(",")) for v in args.variants]
     programs = {}
     for e, b in variants:

@@ -255,3 +255,21 @@ def test_a_range_that_starts_with_a_minus_sign_is_a_value_not_an_option():
     assert args.posture == "-0.1:0.2"
     # an option after it is left alone (argparse then says the value is missing)
     assert _join_ranges(["tune", "--posture", "--json"]) == ["tune", "--posture", "--json"]
+
+
+def test_lane_defaults_of_the_cli_are_the_runners():
+    # the CLI spells its lane defaults out (it builds its parser without the engine);
+    # they are the runner's, which the sweep, the atlas's basin runs and the screen use
+    import inspect
+
+    from ultmodel_jax import screen
+    from ultmodel_jax.atlas import AtlasSpec
+    from ultmodel_jax.cli import build_parser
+    from ultmodel_jax.runner import DEFAULT_LANES
+
+    parser = build_parser()
+    assert parser.parse_args(["sweep"]).lanes == DEFAULT_LANES
+    assert parser.parse_args(["atlas", "--out", "a.nc"]).basin_lanes == DEFAULT_LANES
+    assert AtlasSpec.__dataclass_fields__["basin_lanes"].default == DEFAULT_LANES
+    for f in (screen.screen_gains, screen.screen_and_tune):
+        assert inspect.signature(f).parameters["lanes"].default == DEFAULT_LANES

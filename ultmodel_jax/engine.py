@@ -647,7 +647,6 @@ class _Packed:
             leaves.append(v)
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
-
     def field(self, packed: dict, path: str) -> np.ndarray:
         """One leaf, `path` as `jax.tree_util.keystr` writes it (e.g. `".cell"`), read
         from `packed` on the host with numpy (lane axis first): no JAX operation, so
