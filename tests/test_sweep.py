@@ -320,6 +320,12 @@ def test_packed_lane_layout_round_trips_exactly():
                     strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # numpy matrices unpack on the host into numpy leaves (the runner's shrink)
+    host = lay.unpack({g: np.asarray(m) for g, m in packed.items()})
+    for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(host),
+                    strict=True):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), b)
     # packing only the moving groups gives the same matrices for them
     moving = lay.pack(tree, lay.moving_groups())
     assert set(moving) == {"fm", "im"}

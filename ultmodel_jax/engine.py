@@ -591,7 +591,10 @@ class _Packed:
     carries its lanes packed: gathering the lanes of the event path and scattering
     them back are then a few operations, not one per leaf (about 40); the solver step
     reads its state rows without a transpose; and the plain step rewrites only the
-    matrices of the fields it moves. Packing and unpacking are exact (bools as 0/1).
+    matrices of the fields it moves. Packing and unpacking are exact (bools as 0/1);
+    `unpack` of numpy matrices runs on the host with numpy, no JAX operation (the
+    runner's shrink: unpacking the device's pool eagerly cost about half a second of
+    small compiles).
     `unpack_soa`/`pack_soa` are the same in struct-of-arrays view (each leaf with its
     lane axis last, as the solver step works on it; no transposes); `lane_axis=-1`
     builds the layout from a tree in that view. Keeping every field in one fused
@@ -602,7 +605,6 @@ class _Packed:
     def __init__(self, tree, moving=lambda path: True, lane_axis=0):
         leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
         self.meta, self.rows = [], {}  # (group, first row, rows, shape, dtype) per leaf
-        self.paths = [jax.tree_util.keystr(path) for path, _ in leaves]
         for path, leaf in leaves:
             shape = leaf.shape[1:] if lane_axis == 0 else leaf.shape[:-1]
             kind = "f" if leaf.dtype == jnp.float64 else "i"
@@ -646,16 +648,6 @@ class _Packed:
                 v = (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
             leaves.append(v)
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
-
-    def field(self, packed: dict, path: str) -> np.ndarray:
-        """One leaf, `path` as `jax.tree_util.keystr` writes it (e.g. `".cell"`), read
-        from `packed` on the host with numpy (lane axis first): no JAX operation, so
-        nothing is traced or compiled (unpacking the whole pool eagerly costs about
-        half a second of small compiles)."""
-        g, a, w, shape, dtype = self.meta[self.paths.index(path)]
-        rows = np.asarray(packed[g][a:a + w])
-        v = rows.T.reshape((rows.shape[1],) + shape)
-        return (v != 0) if dtype == jnp.bool_ else v.astype(dtype)
 
 
 def _take_packed(packed, idx):

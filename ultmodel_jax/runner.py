@@ -279,12 +279,12 @@ class PoolRunner:
         a pool of `small` lanes (in lane order, then idle lanes), and its compiled
         advance program (`adv`, or from this process, the program cache, or
         compiled)."""
-        cell = self._layout(q).field(pool.packed, ".cell")
+        host = {g: np.asarray(m) for g, m in pool.packed.items()}
+        cell = self._layout(q).unpack(host).cell  # (numpy: nothing traced)
         order = np.argsort(cell < 0, kind="stable")[:small]
         if np.sum(cell >= 0) > small:
             raise AssertionError("a pool shrinks only when its runs fit")
-        packed = {g: jax.device_put(np.asarray(m)[:, order], dev)
-                  for g, m in pool.packed.items()}
+        packed = {g: jax.device_put(m[:, order], dev) for g, m in host.items()}
         pool = engine.Pool(packed, pool.stats)
         if adv is None:
             adv = self._drain_program(pool, q, n, it, dev, stats, small)
