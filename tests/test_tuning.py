@@ -36,13 +36,13 @@ GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta")
 # 0.170 rad, its range 0.073 .. 0.246 rad), so that the posture term and its gradient
 # are not zero
 BAND = PostureBand(mean_min=0.2, mean_max=0.3, theta_min=0.1, theta_max=0.2)
-# every term on (the compiled program depends only on which terms are on, not on the
-# weights or the band, so every test here and the CLI test share one compilation)
+# every term on but the ground terms (one compiled program holds every term, each
+# switched by its weight: every objective here and the CLI test share it)
 OB_ALL = tn.Objective.parse(
     "stability,speed=10,robustness=0.5,margin=0.1,fold=0.1,posture=0.2",
     perturbation=0.01, posture_band=BAND)
-# the same structure weighted for stability alone (a weight of 0 would drop a term and
-# change the program, so robustness and posture stay on with a tiny weight)
+# weighted for stability, with robustness and posture on at a tiny weight (their parts
+# are computed: `TuneAux` holds NaN for a term that is off)
 OB = tn.Objective.parse("stability,robustness=1e-9,margin=0.1,fold=0.1,posture=1e-9",
                         perturbation=0.01, posture_band=BAND)
 # the posture term alone (the others weighted 1e-12), for its own gradient check
@@ -119,6 +119,15 @@ def test_objective_gradient_matches_finite_differences(cycle):
                             objective=OB_ALL)
     tn._value_and_grad(other, jnp.asarray(u0), jnp.asarray(cycle.z))
     assert _n_programs() == n_programs
+    # so does an objective with its optional terms off: those parts read NaN and add
+    # nothing (the total is the stability bound alone)
+    plain = tn.make_problem(P, S, gains=GAINS, objective=tn.Objective(stability=1.0))
+    a0 = tn._value_and_grad(plain, jnp.asarray(u0), jnp.asarray(cycle.z))[0]
+    assert _n_programs() == n_programs
+    assert np.isnan([float(a0.contraction), float(a0.liftoff_acceleration),
+                     float(a0.posture_violation), float(a0.step_contraction),
+                     float(a0.rough_hits)]).all()
+    assert float(a0.total) == float(a0.gelfand) == float(aux.gelfand)
     g = np.asarray(grad)
     assert np.all(np.abs(g) > 1e-3)  # every gain matters here
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))

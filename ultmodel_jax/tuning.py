@@ -27,7 +27,12 @@ Reparametrisation (optimisation variable `u`, one per tuned name, `u = 0` at the
   `v = pi * (sigmoid(u + logit(delta_start / pi + 1/2)) - 1/2)`;
 - `l0_des` in `(0, l0)`: `v = l0 * sigmoid(u + logit(l0_des_start / l0))`.
 
-Objective terms (weights in `Objective`; a weight of 0 drops the term):
+Objective terms (weights in `Objective`; a weight of 0 turns a term off: it adds 0
+and its part reads NaN in `TuneAux`. One compiled program holds every term, each
+in a `lax.cond` on its weight, so no choice of terms, weights, band, perturbation or
+ground settings compiles again, and a term that is off costs nothing when it runs;
+`robustness` and `step_down` share one branch, which hops both perturbed starts
+when either is on):
 
 - `stability`: a smooth upper bound of the spectral radius, Gelfand's
   `rho_k = ||DP^k||_F^(1/k)` with `k = 2^gelfand_squarings` (default 32). It is smooth
@@ -323,6 +328,7 @@ class _Problem(eqx.Module):
     setpoints: Setpoints
     thresholds: Thresholds
     weights: jnp.ndarray  # the objective's weights in WEIGHTS order (no recompile)
+    perturbation: jnp.ndarray  # the robustness term's relative lowering of y_c
     band: jnp.ndarray  # the posture band (mean_min, mean_max, theta_min, theta_max)
     ground: jnp.ndarray  # (step_height, rough_sigma, rough_length, rough_steps)
 
@@ -409,42 +415,54 @@ class _Problem(eqx.Module):
         J, r = jax.jacfwd(zmap, has_aux=True)(z)
         ob = self.objective
         w = dict(zip(WEIGHTS, self.weights, strict=True))
+        nan = jnp.asarray(jnp.nan, jnp.float64)
         rho_s = gelfand_radius(J, ob.gelfand_squarings)
         v = mean_speed(self.section, z, r, p, s)
         speed_err = (v - s.xd_c_des) / s.xd_c_des
         total = w["stability"] * rho_s + w["speed"] * speed_err**2
-        contraction = lift = jnp.nan
         fold = -jnp.linalg.slogdet(jnp.eye(J.shape[0]) - J)[1]
         total = total + w["fold"] * fold
-        if ob.margin > 0:
-            # the foot's upward acceleration just after the cycle's lift-off
+        # the optional terms: each in a `cond` on its weight (an array leaf), so that
+        # one program serves every objective and a term that is off costs nothing
+        # when it runs (the weight does not depend on `u`: under `jacfwd` the `cond`
+        # stays a `cond`); a term that is off adds 0 and reads NaN in `TuneAux`
+
+        def margin(_):  # the foot's upward acceleration just after the lift-off
             lift = foot_lift_acceleration(r.x_liftoff, p, s, r.phi_d_liftoff)
-            total = total + w["margin"] * jnp.where(
-                lift > 0, -jnp.log(lift / (lift + p.g)), jnp.inf)
-        step = hits = jnp.nan
-        starts = []  # perturbed starts of the contraction terms
-        if ob.robustness > 0:
-            starts.append(perturb_apex(z, ob.perturbation))
-        if ob.step_down > 0:  # the apex raised above the ground by the step's height
-            starts.append(raise_apex(z, self.ground[0]))
-        if starts:
-            c = self._contractions(jnp.stack(starts), z, u)
-            if ob.robustness > 0:
-                contraction = c[0]
-                total = total + w["robustness"] * contraction
-            if ob.step_down > 0:
-                step = c[-1]
-                total = total + w["step_down"] * step
-        if ob.rough > 0:
-            hits = map_rough_hits(r, p, s, self.opts, self.ground[1], self.ground[2])
-            total = total + w["rough"] * self.ground[3] * hits
-        nan = jnp.asarray(jnp.nan, jnp.float64)
-        posture = Posture(nan, nan, nan, nan, nan, nan)
-        violation = nan
-        if ob.posture > 0:
-            posture = map_posture(r, p, s, self.opts)
-            violation = band_violation(self.band, posture) / POSTURE_SCALE**2
-            total = total + w["posture"] * violation
+            return lift, w["margin"] * jnp.where(lift > 0, -jnp.log(lift / (lift + p.g)),
+                                                 jnp.inf)
+
+        lift, term = jax.lax.cond(w["margin"] > 0, margin, lambda _: (nan, nan), None)
+        total = total + jnp.where(w["margin"] > 0, term, 0.0)
+
+        def contractions(_):  # the perturbed starts: the lowered and the raised apex
+            return self._contractions(jnp.stack([perturb_apex(z, self.perturbation),
+                                                 raise_apex(z, self.ground[0])]), z, u)
+
+        if self.section == "apex":  # (they perturb the apex: `tune_gains` checks it)
+            c = jax.lax.cond((w["robustness"] > 0) | (w["step_down"] > 0), contractions,
+                             lambda _: jnp.full((2,), jnp.nan), None)
+        else:
+            c = jnp.full((2,), jnp.nan)
+        contraction = jnp.where(w["robustness"] > 0, c[0], nan)
+        total = total + jnp.where(w["robustness"] > 0, w["robustness"] * c[0], 0.0)
+        step = jnp.where(w["step_down"] > 0, c[1], nan)
+        total = total + jnp.where(w["step_down"] > 0, w["step_down"] * c[1], 0.0)
+
+        hits = jax.lax.cond(
+            w["rough"] > 0,
+            lambda _: map_rough_hits(r, p, s, self.opts, self.ground[1], self.ground[2]),
+            lambda _: nan, None)
+        total = total + jnp.where(w["rough"] > 0, w["rough"] * self.ground[3] * hits, 0.0)
+
+        def posture(_):
+            pst = map_posture(r, p, s, self.opts)
+            return pst, band_violation(self.band, pst) / POSTURE_SCALE**2
+
+        posture, violation = jax.lax.cond(
+            w["posture"] > 0, posture,
+            lambda _: (Posture(nan, nan, nan, nan, nan, nan), nan), None)
+        total = total + jnp.where(w["posture"] > 0, w["posture"] * violation, 0.0)
         residual = jnp.max(jnp.abs(jax.lax.stop_gradient(r.z - z)))
         aux = TuneAux(total=total, z=z, residual=residual, iterations=iters,
                       map_result=r.result, jacobian=J, period=r.period, speed=v,
@@ -463,20 +481,10 @@ class _Problem(eqx.Module):
         m = self.objective.robustness_hops
         d0 = jnp.linalg.norm(starts - z, axis=1)
 
-        def one(zk):
-            rk = self.map(zk, u)
-            return rk.z, rk.result == Result.COMPLETED
-
-        step = one if starts.shape[0] == 1 else jax.vmap(one)
-
         def hop(carry, _):
             zk, ok = carry
-            if starts.shape[0] == 1:
-                zn, fine = step(zk[0])
-                zn, fine = zn[None], fine[None]
-            else:
-                zn, fine = step(zk)
-            return (zn, ok & fine), None
+            rk = jax.vmap(lambda zz: self.map(zz, u))(zk)
+            return (rk.z, ok & (rk.result == Result.COMPLETED)), None
 
         (zk, ok), _ = jax.lax.scan(hop, (starts, jnp.ones(starts.shape[0], bool)), None,
                                    length=m)
@@ -842,16 +850,11 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     objective = Objective() if objective is None else objective
-    # the compiled program depends only on which optional terms are on (weights are
-    # array leaves: changing them does not recompile)
-    structure = dataclasses.replace(objective, stability=1.0, speed=1.0, fold=1.0,
-                                    robustness=float(objective.robustness > 0),
-                                    margin=float(objective.margin > 0),
-                                    posture=float(objective.posture > 0),
-                                    step_down=float(objective.step_down > 0),
-                                    rough=float(objective.rough > 0),
-                                    step_height=0.1, rough_sigma=0.02, rough_length=0.3,
-                                    rough_steps=100, posture_band=PostureBand())
+    # the compiled program holds every term, each switched by its weight (the weights,
+    # the band, the perturbation and the ground's settings are array leaves): no
+    # objective recompiles it, only the number of hops and of Gelfand squarings do
+    structure = Objective(robustness_hops=objective.robustness_hops,
+                          gelfand_squarings=objective.gelfand_squarings)
     names = tuple(gains)
     return _Problem(names=names,
                     ref=jnp.asarray(_ref_values(names, params, setpoints), jnp.float64),
@@ -861,6 +864,7 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
                     thresholds=Thresholds() if thresholds is None else thresholds,
                     weights=jnp.asarray([getattr(objective, n) for n in WEIGHTS],
                                         jnp.float64),
+                    perturbation=jnp.asarray(objective.perturbation, jnp.float64),
                     band=objective.posture_band.as_array(),
                     ground=jnp.asarray([objective.step_height, objective.rough_sigma,
                                         objective.rough_length, objective.rough_steps],
