@@ -79,14 +79,23 @@ def test_ift_sensitivities_match_finite_differences(cycle):
     assert sens["dspectral_radius"] == pytest.approx(fd_rho, rel=1e-4)
     np.testing.assert_allclose(np.abs(sens["multipliers"]), np.abs(cycle.multipliers),
                                rtol=1e-9, atol=1e-12)
-    # its program depends on the parameter's name, the section and the solver options,
-    # not on the values: another cycle at another c runs the same program
+    # its program depends on the section and the solver options, not on the values nor
+    # on the name (a one-hot direction argument): another cycle at another c, and a
+    # set-point, run the same program
     from ultmodel_jax import cycles
 
     n = cycles.TRACES["sensitivity"]
     other = cycle_sensitivity(plus, "c", u.Params(c=3800.0 + h), S)
     assert n + cycles.LOADS["sensitivity"] >= 1 and cycles.TRACES["sensitivity"] == n
     assert np.all(np.isfinite(other["dz"]))
+    sl = cycle_sensitivity(cycle, "l0_des", P, S)
+    assert cycles.TRACES["sensitivity"] == n
+    hl = 1e-5
+    pl = find_limit_cycle(P, u.Setpoints(S.xd_c_des, S.l0_des + hl), z0=cycle.z)
+    ml = find_limit_cycle(P, u.Setpoints(S.xd_c_des, S.l0_des - hl), z0=cycle.z)
+    fdl = (pl.z - ml.z) / (2 * hl)
+    big = np.abs(fdl) > 1e-3 * np.max(np.abs(fdl))
+    assert (np.abs(sl["dz"] - fdl)[big] / np.abs(fdl)[big]).max() <= 1e-4  # (2.2e-7)
 
 
 STABLE_P = u.Params(c=3800.0, d_vpp=0.1)
@@ -116,8 +125,9 @@ def test_continuation_follows_a_stable_cycle():
     assert line[0].spectral_radius == pytest.approx(0.7204, abs=2e-3)
     assert line[1].spectral_radius == pytest.approx(0.8671, abs=2e-3)
     assert all(c.stable for c in line)
-    # the predictor's program (the IFT tangent) is one per parameter name: the second
-    # step, at other values, ran the first step's (none new if this process had it)
+    # the predictor's program (the IFT tangent) is one for every parameter name: the
+    # second step, at other values, ran the first step's (none new if this process
+    # had it)
     assert cycles.TRACES["tangent"] + cycles.LOADS["tangent"] - programs <= 1
 
 

@@ -38,17 +38,6 @@ def _replace(params, setpoints, name, value):
     return with_values(params, setpoints, **{name: value})[:2]
 
 
-def _param_map(name, params, setpoints, thresholds, section, opts):
-    """`(z, v) -> P(z)` with parameter `name` set to `v`."""
-    P = return_map(section)
-
-    def Pz(zz, v):
-        p, s = _replace(params, setpoints, name, v)
-        return P(zz, p, s, thresholds, opts).z
-
-    return Pz
-
-
 def _ift_tangent(Pz, z, value):
     """`(DP, dz*/dp)` with `dz*/dp = (I - DP)^{-1} dP/dp` (implicit function theorem).
     Both Jacobians from one forward pass over `(z, p)` together (one copy of the map's
@@ -60,19 +49,37 @@ def _ift_tangent(Pz, z, value):
     return J, jnp.linalg.solve(jnp.eye(n) - J, dPdp)
 
 
+#: the names a sensitivity or a continuation can follow, in the order of the direction
+#: vector of `_at_parameter`'s program
+_NAMES = PARAM_NAMES + SETPOINT_NAMES
+
+
 def _at_parameter(label, body, z, value, name, params, setpoints, thresholds, section,
                   opts):
-    """`body(Pz, z, value)` with `Pz` the map in `(z, p)` for parameter `name`
-    (`_param_map`): one program per `(label, name, section, opts)` through
-    `cycles._program` (`cycles.TRACES[label]`), so that a new process loads it whole
-    from the program cache instead of tracing it (the sensitivity's about 15 s on this
-    project's machine); parameter and set-point values are its arguments."""
-    def fn(zz, v, p, s, t):
-        return body(_param_map(name, p, s, t, section, opts), zz, v)
+    """`body(Pz, z, value)` with `Pz(z, v)` the map with parameter `name` at `v`: one
+    program per `(label, section, opts)` through `cycles._program`
+    (`cycles.TRACES[label]`), for every parameter and set-point: the name enters as a
+    direction, a one-hot array argument `e`, and the map takes every parameter `q_i` as
+    `q_i + (v - value) e_i` (equal to `q_i` at `v = value`, its derivative in `v` the
+    chosen one's; `params` and `setpoints` hold `value` already). A new process loads
+    the program whole from the program cache instead of tracing it (the sensitivity's
+    about 15 s on this project's machine); names and values are its arguments."""
+    def fn(zz, v, e, p, s, t):
+        P = return_map(section)
 
-    return _program(label, (name, section, opts), fn,
-                    (jnp.asarray(z, jnp.float64), jnp.asarray(value, jnp.float64), params,
-                     setpoints, thresholds))
+        def Pz(w, vv):
+            d = vv - v
+            pp, ss = with_values(p, s, **{
+                n: getattr(p if n in PARAM_NAMES else s, n) + d * e[i]
+                for i, n in enumerate(_NAMES)})[:2]
+            return P(w, pp, ss, t, opts).z
+
+        return body(Pz, zz, v)
+
+    e = jnp.asarray([n == name for n in _NAMES], jnp.float64)
+    return _program(label, (section, opts), fn,
+                    (jnp.asarray(z, jnp.float64), jnp.asarray(value, jnp.float64), e,
+                     params, setpoints, thresholds))
 
 
 def _sensitivity_body(Pz, z, value):
