@@ -429,11 +429,10 @@ class _Problem(eqx.Module):
 
         def margin(_):  # the foot's upward acceleration just after the lift-off
             lift = foot_lift_acceleration(r.x_liftoff, p, s, r.phi_d_liftoff)
-            return lift, w["margin"] * jnp.where(lift > 0, -jnp.log(lift / (lift + p.g)),
-                                                 jnp.inf)
+            return lift, jnp.where(lift > 0, -jnp.log(lift / (lift + p.g)), jnp.inf)
 
-        lift, term = jax.lax.cond(w["margin"] > 0, margin, lambda _: (nan, nan), None)
-        total = total + jnp.where(w["margin"] > 0, term, 0.0)
+        lift, barrier = jax.lax.cond(w["margin"] > 0, margin, lambda _: (nan, nan), None)
+        total = total + jnp.where(w["margin"] > 0, w["margin"] * barrier, 0.0)
 
         def contractions(_):  # the perturbed starts: the lowered and the raised apex
             return self._contractions(jnp.stack([perturb_apex(z, self.perturbation),
