@@ -31,7 +31,11 @@ from ultmodel_jax.starts import STABLE_GUESS
 P = u.Params(c=3800.0, d_vpp=0.1)
 S = u.Setpoints(2.5, 0.05)
 GUESS = list(STABLE_GUESS)
-GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta")
+# the paper's five gains, delta and the set-point l0_des: seven, as the atlas tunes
+# (its seventh is b_leg), so that this file, the atlas, the ground terms' tests, the
+# gain-tuning notebook and the CLI test run one tuning program (it depends on the
+# number of gains, not on which)
+GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta", "l0_des")
 # a posture band the stable cycle here violates on three sides (its mean inclination is
 # 0.170 rad, its range 0.073 .. 0.246 rad), so that the posture term and its gradient
 # are not zero
@@ -128,6 +132,13 @@ def test_objective_gradient_matches_finite_differences(cycle):
                      float(a0.posture_violation), float(a0.step_contraction),
                      float(a0.rough_hits)]).all()
     assert float(a0.total) == float(a0.gelfand) == float(aux.gelfand)
+    # and the same gains in another order: the same program, the same objective, the
+    # gradient in that order
+    rev = tn.make_problem(P, S, gains=GAINS[::-1], objective=OB_ALL)
+    a_rev, g_rev, _ = tn._value_and_grad(rev, jnp.asarray(u0), jnp.asarray(cycle.z))
+    assert _n_programs() == n_programs
+    assert float(a_rev.total) == pytest.approx(float(aux.total), rel=1e-13)
+    np.testing.assert_allclose(np.asarray(g_rev)[::-1], np.asarray(grad), rtol=1e-12)
     g = np.asarray(grad)
     assert np.all(np.abs(g) > 1e-3)  # every gain matters here
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))
@@ -199,15 +210,16 @@ def test_rejected_steps_keep_the_last_cycle(cycle):
     assert again.spectral_radius == pytest.approx(res.cycle_after.spectral_radius,
                                                   rel=1e-7)
     for n in GAINS:
-        assert float(getattr(res.params, n)) == pytest.approx(res.values_after[n])
+        model = res.params if n in u.Params.__dataclass_fields__ else res.setpoints
+        assert float(getattr(model, n)) == pytest.approx(res.values_after[n])
 
 
 def test_tuning_lowers_the_radius(cycle):
-    # With delta among the gains, at learning rate 0.02 the first three trial steps are
-    # rejected and the accepted fourth lowers max|lambda| (0.770 -> 0.721) but raises
-    # the objective (1.039 -> 1.065: Adam's first steps move every variable by about
-    # the step size, which is no descent direction here). At 0.01 the second accepted
-    # step brings it to 1.010 (measured).
+    # With delta and l0_des among the gains, at learning rate 0.02 the first three
+    # trial steps are rejected and the accepted fourth lowers max|lambda| (0.770 ->
+    # 0.748) but raises the objective (1.039 -> 1.077: Adam's first steps move every
+    # variable by about the step size, which is no descent direction here). At 0.01
+    # the second accepted step brings it to 1.008, max|lambda| 0.756 (measured).
     res = tn.tune_gains(P, S, z0=cycle.z, gains=GAINS, iterations=4,
                         learning_rate=0.01, objective=OB)
     acc = [h for h in res.history if h.accepted]
@@ -254,13 +266,16 @@ def test_objective_parse_errors(text, match):
 
 
 def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
-    # here, not in test_screen.py: it tunes with this file's program (GAINS, OB_ALL),
-    # compiled once per test process
+    # here, not in test_screen.py: it tunes with this file's program (seven gains,
+    # OB_ALL), compiled once per test process; the atlas's seven, which the screen's
+    # box holds
     from helpers import TUNED
 
     from ultmodel_jax import screen as sc
 
+    GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
     box = {n: (v * 0.99, v * 1.01, "linear") for n, v in TUNED.items() if n in GAINS}
+    assert set(box) == set(GAINS)
     p, s5 = u.Params(b_leg=TUNED["b_leg"]), u.Setpoints(5.0, 0.087)
     # OB_ALL's posture band is far from these gaits' (they lean back): a posture slack
     # of 1.5 rad lets the screen's posture filter pass them
@@ -291,7 +306,7 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
 
 def test_tune_cli_json(capsys):
     # here, not in test_cli.py: `ultmodel tune` runs in this process with this file's
-    # program (GAINS, OB_ALL), compiled once per test process
+    # program (seven gains, OB_ALL), compiled once per test process
     from helpers import run_cli
 
     from ultmodel_jax.figures import STABLE_GUESS
@@ -300,7 +315,7 @@ def test_tune_cli_json(capsys):
     code, out, _ = run_cli(["tune", "--xd-des", "2.5", "--l0-des", "0.05", "--set",
                             "c=3800", "--set", "d_vpp=0.1", "--z0", z0,
                             "--iterations", "2", "--learning-rate", "0.02",
-                            "--gains", "c,b,K,phi0,d_vpp,delta", "--screen", "0",
+                            "--gains", ",".join(GAINS), "--screen", "0",
                             # the terms of tests/test_tuning.py (one compilation)
                             "--objective",
                             "stability,speed=10,robustness=0.5,margin=0.1,fold=0.1",
@@ -314,7 +329,7 @@ def test_tune_cli_json(capsys):
                 "z_before", "z_after", "speed_before", "speed_after", "result"):
         assert key in d, key
     assert d["gains_before"]["c"] == 3800.0 and d["result"] == "converged"
-    assert set(d["gains_after"]) == {"c", "b", "K", "phi0", "d_vpp", "delta"}
+    assert set(d["gains_after"]) == set(GAINS)
     assert "screen" not in d
     assert len(d["objective_history"]) == 1 + 2 - d["rejected_steps"]
     # the survival check is the simulation from the -7.5 % apex, before and after
@@ -322,13 +337,13 @@ def test_tune_cli_json(capsys):
                           ("after", d["values_after"], d["z_after"])):
         p = u.Params(**{k: v for k, v in {**{"c": 3800.0, "d_vpp": 0.1}, **vals}.items()
                         if k in u.Params.__dataclass_fields__})
-        sim = tn.perturbed_survival(z, p, u.Setpoints(2.5, 0.05), fraction=0.01,
-                                    n_steps=3)
+        sp = u.Setpoints(2.5, vals["l0_des"])  # (l0_des is among the tuned gains)
+        sim = tn.perturbed_survival(z, p, sp, fraction=0.01, n_steps=3)
         assert d["check"][when] == {"steps": int(sim.steps_completed),
                                     "result": u.Result(int(sim.result)).label}
         # the cycle's posture (rad), as the posture module measures it
         assert set(d[f"posture_{when}"]) == {"mean_theta", "min_theta", "max_theta"}
-        po = cycle_posture(z, p, u.Setpoints(2.5, 0.05)).as_json()
+        po = cycle_posture(z, p, sp).as_json()
         assert d[f"posture_{when}"] == pytest.approx(po, abs=1e-10)
     code, _, err = run_cli(["tune", "--gains", "m_c", "--z0", z0], capsys)
     assert code == 2 and "cannot tune 'm_c'" in err

@@ -233,18 +233,30 @@ def _ref_values(names, params, setpoints):
     return tuple(ref)
 
 
+def _value_of(name, u, ref, params):
+    """The value of tunable `name` at variable `u` (`ref`: its `v_ref` or logit
+    offset, `_ref_values`)."""
+    if name == "phi0":
+        return (math.pi / 2) * jax.nn.sigmoid(u + ref)
+    if name == "delta":
+        return math.pi * (jax.nn.sigmoid(u + ref) - 0.5)
+    if name == "l0_des":
+        return params.l0 * jax.nn.sigmoid(u + ref)
+    return ref * jnp.exp(u)
+
+
 def _values(u, names, ref, params):
-    out = {}
+    return {n: _value_of(n, u[i], ref[i], params) for i, n in enumerate(names)}
+
+
+def _selection(names):
+    """`(len(names), len(TUNABLE))` one-hot: row `i` marks where gain `i` stands in
+    `TUNABLE` (an array, so that the tuning program does not depend on which gains
+    are tuned, only on how many)."""
+    sel = np.zeros((len(names), len(TUNABLE)))
     for i, n in enumerate(names):
-        if n == "phi0":
-            out[n] = (math.pi / 2) * jax.nn.sigmoid(u[i] + ref[i])
-        elif n == "delta":
-            out[n] = math.pi * (jax.nn.sigmoid(u[i] + ref[i]) - 0.5)
-        elif n == "l0_des":
-            out[n] = params.l0 * jax.nn.sigmoid(u[i] + ref[i])
-        else:
-            out[n] = ref[i] * jnp.exp(u[i])
-    return out
+        sel[i, TUNABLE.index(n)] = 1.0
+    return sel
 
 
 def _apply(values, params, setpoints):
@@ -317,8 +329,10 @@ class TuneAux(eqx.Module):
 
 
 class _Problem(eqx.Module):
-    names: tuple = eqx.field(static=True)
-    ref: jnp.ndarray  # per name: v_ref or the logit offset (an array: no recompiles)
+    # which gains are tuned, and their references, are arrays: one program for every
+    # choice of the same number of gains
+    select: jnp.ndarray  # (gains, len(TUNABLE)) one-hot (`_selection`)
+    ref: jnp.ndarray  # per TUNABLE name: v_ref or the logit offset (1.0 where untuned)
     section: str = eqx.field(static=True)
     objective: Objective = eqx.field(static=True)
     opts: SolverOptions
@@ -333,8 +347,16 @@ class _Problem(eqx.Module):
     ground: jnp.ndarray  # (step_height, rough_sigma, rough_length, rough_steps)
 
     def models(self, u):
-        return _apply(_values(u, self.names, self.ref, self.params), self.params,
-                      self.setpoints)
+        """`(params, setpoints)` at the gain variables `u`: each tuned name's value
+        (`_value_of`), every other name's as it is."""
+        u_all = u @ self.select  # (exact: one 1 per column at most, 0 elsewhere)
+        tuned = jnp.sum(self.select, axis=0) > 0
+        values = {}
+        for j, n in enumerate(TUNABLE):
+            own = getattr(self.params if n in PARAM_NAMES else self.setpoints, n)
+            values[n] = jnp.where(tuned[j], _value_of(n, u_all[j], self.ref[j],
+                                                      self.params), own)
+        return _apply(values, self.params, self.setpoints)
 
     def map(self, z, u):
         p, s = self.models(u)
@@ -727,7 +749,7 @@ def tune_gains(params: Params | None = None, setpoints: Setpoints | None = None,
     problem = make_problem(params, setpoints, thresholds, gains=names,
                            objective=objective, section=section, opts=opts, tol=tol,
                            max_newton=max_newton)
-    ref = problem.ref
+    ref = _ref_values(names, params, setpoints)
     aux, grad, dz = _value_and_grad(problem, jnp.asarray(u), jnp.asarray(z0))
     cycle0 = _cycle_from_aux(aux, section, tol)
     if cycle0.result != CycleResult.CONVERGED:
@@ -855,8 +877,9 @@ def make_problem(params=None, setpoints=None, thresholds=None, *, gains, objecti
     structure = Objective(robustness_hops=objective.robustness_hops,
                           gelfand_squarings=objective.gelfand_squarings)
     names = tuple(gains)
-    return _Problem(names=names,
-                    ref=jnp.asarray(_ref_values(names, params, setpoints), jnp.float64),
+    ref = dict(zip(names, _ref_values(names, params, setpoints), strict=True))
+    return _Problem(select=jnp.asarray(_selection(names), jnp.float64),
+                    ref=jnp.asarray([ref.get(n, 1.0) for n in TUNABLE], jnp.float64),
                     section=section, objective=structure,
                     opts=SolverOptions() if opts is None else opts, tol=tol,
                     max_newton=max_newton, params=params, setpoints=setpoints,
