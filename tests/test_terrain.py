@@ -199,9 +199,12 @@ def test_engine_matches_simulate_on_uneven_ground():
     """The sweep engine (its own stepping and event location) on one terrain per row:
     steps and codes as `simulate`, last apex within solver tolerance."""
     from ultmodel_jax.sweep import run_starts
+    from ultmodel_jax.uneven import pad
 
     p, s, x0, phi = _gait()
-    terrains = [Terrain.step(3.0, dh) for dh in (-0.05, 0.0, 0.03, 0.15)]
+    # (each step padded to the 128 breakpoints of the rough-ground tests below, whose
+    # engine program it then shares: the extra breakpoints do not change the ground)
+    terrains = [pad(Terrain.step(3.0, dh), 128) for dh in (-0.05, 0.0, 0.03, 0.15)]
     rows = T.stack(terrains)
     n = len(terrains)
     out, _ = run_starts(p, s, u.Thresholds(terrain=rows), np.repeat(x0[None], n, 0), phi,
