@@ -107,16 +107,15 @@ def test_objective_gradient_matches_finite_differences(cycle):
     assert rho <= float(aux.gelfand) <= 1.5 * rho
     assert rho == pytest.approx(cycle.spectral_radius, rel=1e-8)
 
-    def obj(uu):  # (the same compiled program; its aux holds the objective value)
-        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0].total
-
-    def zstar(uu):
-        return tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0].z
+    def obj_and_z(uu):  # (the same compiled program; its aux holds both)
+        a = tn._value_and_grad(prob, jnp.asarray(uu), jnp.asarray(cycle.z))[0]
+        return np.r_[float(a.total), np.asarray(a.z)]
 
     h = 1e-4
     n_programs = _n_programs()
     assert n_programs >= 1
-    fd = _richardson(obj, u0, h)
+    fd_all = _richardson(obj_and_z, u0, h)  # (one evaluation per point for both)
+    fd, fdz = fd_all[0], fd_all[1:]
     # other gain values (u) and another problem of the same structure (other
     # parameter and set-point values) run the same program
     other = tn.make_problem(u.Params(c=3810.0), u.Setpoints(2.51, 0.05), gains=GAINS,
@@ -142,7 +141,6 @@ def test_objective_gradient_matches_finite_differences(cycle):
     g = np.asarray(grad)
     assert np.all(np.abs(g) > 1e-3)  # every gain matters here
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.max(np.abs(g)))
-    fdz = _richardson(zstar, u0, h)
     dz = np.asarray(dz)
     np.testing.assert_allclose(dz, fdz, rtol=1e-5, atol=1e-6 * np.max(np.abs(dz)))
 
