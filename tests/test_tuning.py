@@ -271,13 +271,13 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
 
     from ultmodel_jax import screen as sc
 
-    GAINS = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
-    box = {n: (v * 0.99, v * 1.01, "linear") for n, v in TUNED.items() if n in GAINS}
-    assert set(box) == set(GAINS)
+    gains = ("c", "b", "K", "phi0", "d_vpp", "delta", "b_leg")
+    box = {n: (v * 0.99, v * 1.01, "linear") for n, v in TUNED.items() if n in gains}
+    assert set(box) == set(gains)
     p, s5 = u.Params(b_leg=TUNED["b_leg"]), u.Setpoints(5.0, 0.087)
     # OB_ALL's posture band is far from these gaits' (they lean back): a posture slack
     # of 1.5 rad lets the screen's posture filter pass them
-    kw = dict(gains=GAINS, objective=OB_ALL, box=box, n_samples=2, candidates=1,
+    kw = dict(gains=gains, objective=OB_ALL, box=box, n_samples=2, candidates=1,
               check_steps=5, perturbation=0.075, max_iterations=3, lanes=4,
               posture_slack=1.5)
     res, summary = sc.screen_and_tune(p, s5, **kw)
@@ -287,7 +287,7 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
     assert res is not None and summary["start"]["index"] == summary["tried"][0]["index"]
     start = summary["start"]
     # the tuning started at the screened gain set and its cycle
-    assert res.values_before == pytest.approx({n: start["gains"][n] for n in GAINS})
+    assert res.values_before == pytest.approx({n: start["gains"][n] for n in gains})
     np.testing.assert_allclose(res.cycle_before.z, start["z"], atol=1e-9)
     # its check is the simulation from the tuned apex lowered by 7.5 %
     sim = tn.perturbed_survival(res.cycle_after.z, res.params, s5, fraction=0.075,
@@ -297,7 +297,7 @@ def test_screen_and_tune_starts_from_a_survivor_and_reports_the_given_before():
     assert summary["passed"] == (res.converged and int(sim.steps_completed) == 5)
     # with before=(cycle, speed), "before" is the given model's gains and that cycle
     res2, _ = sc.screen_and_tune(p, s5, before=(res.cycle_after, 1.23), **kw)
-    assert res2.values_before == pytest.approx({n: float(getattr(p, n)) for n in GAINS})
+    assert res2.values_before == pytest.approx({n: float(getattr(p, n)) for n in gains})
     assert res2.cycle_before is res.cycle_after and res2.speed_before == 1.23
     np.testing.assert_allclose(res2.cycle_after.z, res.cycle_after.z, atol=1e-12)
 
