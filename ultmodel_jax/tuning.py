@@ -449,12 +449,15 @@ class _Problem(eqx.Module):
         # when it runs (the weight does not depend on `u`: under `jacfwd` the `cond`
         # stays a `cond`); a term that is off adds 0 and reads NaN in `TuneAux`
 
+        def weighted(name, value, scale=1.0):  # the term's share of the total (0: off)
+            return jnp.where(w[name] > 0, w[name] * scale * value, 0.0)
+
         def margin(_):  # the foot's upward acceleration just after the lift-off
             lift = foot_lift_acceleration(r.x_liftoff, p, s, r.phi_d_liftoff)
             return lift, jnp.where(lift > 0, -jnp.log(lift / (lift + p.g)), jnp.inf)
 
         lift, barrier = jax.lax.cond(w["margin"] > 0, margin, lambda _: (nan, nan), None)
-        total = total + jnp.where(w["margin"] > 0, w["margin"] * barrier, 0.0)
+        total = total + weighted("margin", barrier)
 
         def contractions(_):  # the perturbed starts: the lowered and the raised apex
             return self._contractions(jnp.stack([perturb_apex(z, self.perturbation),
@@ -466,15 +469,15 @@ class _Problem(eqx.Module):
         else:
             c = jnp.full((2,), jnp.nan)
         contraction = jnp.where(w["robustness"] > 0, c[0], nan)
-        total = total + jnp.where(w["robustness"] > 0, w["robustness"] * c[0], 0.0)
+        total = total + weighted("robustness", c[0])
         step = jnp.where(w["step_down"] > 0, c[1], nan)
-        total = total + jnp.where(w["step_down"] > 0, w["step_down"] * c[1], 0.0)
+        total = total + weighted("step_down", c[1])
 
         hits = jax.lax.cond(
             w["rough"] > 0,
             lambda _: map_rough_hits(r, p, s, self.opts, self.ground[1], self.ground[2]),
             lambda _: nan, None)
-        total = total + jnp.where(w["rough"] > 0, w["rough"] * self.ground[3] * hits, 0.0)
+        total = total + weighted("rough", hits, self.ground[3])
 
         def posture(_):
             pst = map_posture(r, p, s, self.opts)
@@ -483,7 +486,7 @@ class _Problem(eqx.Module):
         posture, violation = jax.lax.cond(
             w["posture"] > 0, posture,
             lambda _: (Posture(nan, nan, nan, nan, nan, nan), nan), None)
-        total = total + jnp.where(w["posture"] > 0, w["posture"] * violation, 0.0)
+        total = total + weighted("posture", violation)
         residual = jnp.max(jnp.abs(jax.lax.stop_gradient(r.z - z)))
         aux = TuneAux(total=total, z=z, residual=residual, iterations=iters,
                       map_result=r.result, jacobian=J, period=r.period, speed=v,
