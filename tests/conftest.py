@@ -40,15 +40,24 @@ sys.path.insert(0, os.path.dirname(__file__))
 # The heaviest test files first, so that the two pytest-xdist workers of the test
 # command (`-n 2 --dist loadfile`, which hands whole files to whichever worker runs low)
 # end together, instead of one starting the longest file when the other is nearly done:
-# longest-first scheduling. Seconds per file in CI on 2026-12-18 (commit 1657d9d,
-# `--durations=0`, summed per file): atlas 289, tuning 119, terrain 116, uneven_tuning
-# 106, notebook_gain_tuning 95, sweep 80, figures 68, notebooks 68, jacobians 56, cli 51,
-# cycles 46, compile_cache 45, params 21; the others 12 or less. A file not listed runs
-# after these, in collection order.
-HEAVY_FIRST = ("test_atlas.py", "test_tuning.py", "test_terrain.py",
-               "test_uneven_tuning.py", "test_notebook_gain_tuning.py", "test_sweep.py",
-               "test_figures.py", "test_notebooks.py", "test_jacobians.py",
-               "test_cli.py", "test_cycles.py", "test_compile_cache.py", "test_params.py")
+# longest-first scheduling. Seconds per file (2026-12-21, commit 1246b39, summed per
+# file): atlas 225, tuning 159, sweep 125, terrain 118, notebooks 89, figures 87,
+# jacobians 77, compile_cache 62, uneven_tuning 36, notebook_gain_tuning 33, cycles 24,
+# params 24, cli 12; the others 16 or less. A file not listed runs after these, in
+# collection order. But files that need one program must not start together: the
+# second waits, idle, for the first to compile it (the program cache's file lock).
+# With atlas and tuning first, tuning waited 21 s for atlas's Newton program and atlas
+# 41 s for tuning's objective; with terrain second and uneven_tuning third,
+# uneven_tuning waited 48 s for that objective. So the first two are atlas and
+# terrain (no program in common), sweep (its own engine programs) comes next, and the
+# files that need the tuning objective (uneven_tuning, tuning) after it, when atlas has
+# stored it; cycles (the IFT sensitivity program) before notebooks, whose stability
+# notebook loads it.
+HEAVY_FIRST = ("test_atlas.py", "test_terrain.py", "test_sweep.py",
+               "test_uneven_tuning.py", "test_tuning.py", "test_cycles.py",
+               "test_notebooks.py", "test_figures.py", "test_jacobians.py",
+               "test_compile_cache.py", "test_notebook_gain_tuning.py", "test_params.py",
+               "test_cli.py")
 
 
 def pytest_configure(config):
