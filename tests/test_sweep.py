@@ -437,6 +437,32 @@ def test_a_pool_drains_only_into_lane_counts_whose_bits_match():
         assert runner.drain_lanes(lanes) is None
 
 
+def test_the_small_pools_program_is_kept_per_terrain_shape():
+    # a terrain's breakpoint count is a shape of the engine's programs: two sweeps on
+    # grounds of other lengths in one process must not share the drained pool's
+    # program (they did: the second one's shrink called the first one's program and
+    # failed on its argument shapes; `sweeps/terrain_cost.py` ran into it)
+    import jax
+
+    from ultmodel_jax import engine, runner
+    from ultmodel_jax.sweep import make_cells, make_spec
+
+    r = runner.PoolRunner(DEFAULT_OPTS, lanes=4)
+    dev = jax.local_devices()[0]
+
+    def queue(terrain):
+        cells = make_cells(make_spec({"d_y_c": [0.0]}, P, S, terrain=terrain),
+                           np.zeros(r.queue, np.int64))
+        return engine.Queue(cells, np.zeros(r.queue, np.int32), np.int32(1), True)
+
+    short = queue("rough:sigma=0.003,length=0.3,seed=1,end=20")
+    longer = queue("rough:sigma=0.003,length=0.3,seed=1,end=60")
+    other_seed = queue("rough:sigma=0.003,length=0.3,seed=2,end=60")
+    assert r._drain_key(short, dev, 2) != r._drain_key(longer, dev, 2)
+    assert r._drain_key(longer, dev, 2) == r._drain_key(other_seed, dev, 2)
+    assert r._layout_key(short) != r._layout_key(longer)
+
+
 def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     # once the queue is empty and the runs in flight fit, a device's pool moves them
     # into fewer lanes (another program): the same bits, and fewer idle lane-steps
