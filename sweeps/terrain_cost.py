@@ -1,0 +1,72 @@
+"""What uneven ground costs the sweep engine: one sweep on flat ground, on a step and
+on rough grounds of growing length (more breakpoints), alternately, in one process.
+
+    python sweeps/terrain_cost.py [--rounds 2] [--ends 20,60,200] [--steps 40]
+
+The sweep: 24 x 24 start offsets (`d_y_c` -0.02..0.02 m, `d_thetad` -0.3..0.3 rad/s)
+around the apex of the preset `tuned_5.0_0.087`, `--steps` steps, the engine's
+defaults (Dopri8, 256 lanes on every CPU device); the rough grounds: sigma 3 mm,
+pieces of 0.3 m from x = 1 m to each of `--ends` (m). Each terrain's programs are
+compiled (or loaded) before its first timed run. Prints, per terrain and round, the
+breakpoints, microseconds per lane-hop, per busy lane-hop (times the lane
+efficiency), and the ratio of the latter to flat ground's in the same round."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--ends", default="20,60,200")
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--json", action="store_true", help="one JSON line per run")
+    args = ap.parse_args(argv)
+    from ultmodel_jax.runner import use_all_cpu_cores
+
+    use_all_cpu_cores()
+    from ultmodel_jax.params import Params, Setpoints
+    from ultmodel_jax.sweep import steps_to_fall
+    from ultmodel_jax.terrain import parse
+
+    p, s = Params.preset("tuned_5.0_0.087"), Setpoints(5.0, 0.087)
+    axes = {"d_y_c": "-0.02:0.02:24", "d_thetad": "-0.3:0.3:24"}
+    terrains = ["flat", "step:x=3,dh=0.01"] + [
+        f"rough:sigma=0.003,length=0.3,seed=1,end={float(e):g}"
+        for e in args.ends.split(",")]
+
+    def run(t):
+        ds, st = steps_to_fall(axes, p, s, n_steps=args.steps,
+                               terrain=None if t == "flat" else t)
+        return ds, st.as_dict()
+
+    for t in terrains:  # compile (or load) every terrain's programs first
+        run(t)
+    print(f"{'terrain':46s} {'breaks':>6s} {'us/lane-hop':>11s} {'eff':>5s} "
+          f"{'us/busy':>8s} {'vs flat':>7s}")
+    for r in range(args.rounds):
+        order = terrains if r % 2 == 0 else terrains[::-1]
+        rows = {}
+        for t in order:
+            ds, d = run(t)
+            busy = d["us_per_lane_hop"] * d["lane_efficiency"]
+            rows[t] = (d, busy, float((ds.steps_to_fall.values >= args.steps).mean()))
+        for t in terrains:
+            d, busy, surv = rows[t]
+            nb = 0 if t == "flat" else parse(t).n_breaks
+            ratio = busy / rows["flat"][1]
+            print(f"{t:46s} {nb:6d} {d['us_per_lane_hop']:11.1f} "
+                  f"{d['lane_efficiency']:5.3f} {busy:8.1f} {ratio:7.2f}", flush=True)
+            if args.json:
+                print(json.dumps({"round": r, "terrain": t, "breaks": nb,
+                                  "us_per_lane_hop": d["us_per_lane_hop"],
+                                  "lane_efficiency": d["lane_efficiency"],
+                                  "us_per_busy_lane_hop": busy, "vs_flat": ratio,
+                                  "hops": d["hops"], "run_s": d["run_s"],
+                                  "survivor_fraction": surv}))
+
+
+if __name__ == "__main__":
+    main()
