@@ -503,17 +503,29 @@ def _lane_shapes(cells: Cells, n_lanes: int, opts: SolverOptions):
         jnp.arange(n_lanes, dtype=jnp.int32)), cells)
 
 
+def _ground(cells: Cells):
+    """Which lane fields go into the packed group `"fg"`: an uneven ground's arrays
+    (none on flat ground, whose layout stays as it was). The event path reads them
+    and writes them back only for the lanes that took a new cell: they change only
+    then, and on a ground of many breakpoints they are most of a lane's data (665
+    breakpoints: the write-back of every event call's lanes cost 1.4 MB of selects)."""
+    if cells.thresholds.terrain.is_flat:
+        return lambda path: False
+    return lambda path: path.startswith(".thresholds.terrain.")
+
+
 def lane_layout(cells: Cells, n_lanes: int, opts: SolverOptions) -> _Packed:
     """The packed layout of a pool's lanes (`Pool.packed`), for cells shaped like
     `cells`: `lane_layout(...).unpack(pool.packed)` gives the lanes (e.g. `.cell`, the
     cell each lane runs, -1 when idle)."""
     return _Packed(_lane_shapes(cells, n_lanes, opts),
-                   lambda path: path.split("[")[0] in _MOVING)
+                   lambda path: path.split("[")[0] in _MOVING, ground=_ground(cells))
 
 
 def _layouts(cells: Cells, n_lanes: int, opts: SolverOptions):
     lanes = _lane_shapes(cells, n_lanes, opts)
-    lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING)
+    lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING,
+                          ground=_ground(cells))
     st_layout = _Packed(jax.eval_shape(
         lambda L: _soa_step(lane_layout.unpack_soa(lane_layout.pack(L)), opts)[0], lanes),
         lane_axis=-1)
@@ -593,7 +605,8 @@ class _Packed:
     """The layout of a pytree whose leaves share a leading lane axis, packed into a few
     matrices in struct-of-arrays layout: every float64 component a row of a
     `(rows, lanes)` float64 matrix, every int32 or bool component a row of an int32
-    matrix, each split into the leaves `moving(path)` selects and the rest. The pool
+    matrix, each split into the leaves `moving(path)` selects, those `ground(path)`
+    selects (an uneven ground's arrays, `_ground`) and the rest. The pool
     carries its lanes packed: gathering the lanes of the event path and scattering
     them back are then a few operations, not one per leaf (about 40); the solver step
     reads its state rows without a transpose; and the plain step rewrites only the
@@ -608,7 +621,8 @@ class _Packed:
     measured 0.95x the speed of the previous engine, against 1.18x unsplit (two runs
     of the same A/B script)."""
 
-    def __init__(self, tree, moving=lambda path: True, lane_axis=0):
+    def __init__(self, tree, moving=lambda path: True, lane_axis=0,
+                 ground=lambda path: False):
         leaves, self.treedef = jax.tree_util.tree_flatten_with_path(tree)
         self.meta, self.rows = [], {}  # (group, first row, rows, shape, dtype) per leaf
         for path, leaf in leaves:
@@ -616,7 +630,8 @@ class _Packed:
             kind = "f" if leaf.dtype == jnp.float64 else "i"
             if kind == "i" and leaf.dtype not in (jnp.int32, jnp.bool_):
                 raise TypeError(f"cannot pack a leaf of dtype {leaf.dtype}")
-            group = kind + ("m" if moving(jax.tree_util.keystr(path)) else "s")
+            key = jax.tree_util.keystr(path)
+            group = kind + ("m" if moving(key) else "g" if ground(key) else "s")
             w = int(np.prod(shape, dtype=int))
             self.meta.append((group, self.rows.get(group, 0), w, shape, leaf.dtype))
             self.rows[group] = self.rows.get(group, 0) + w
@@ -779,9 +794,17 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         head = jnp.minimum(head + n_done, qn)
         # (only where the event path ran: the write-back reads and writes every
         # matrix of the pool, and most iterations handle no event)
+        ground = {g: m for g, m in packed.items() if g == "fg"}
+        rest = {g: m for g, m in packed.items() if g != "fg"}
         packed = jax.lax.cond(
             go, lambda pk, sn: _put_packed(pk, jnp.where(valid, sel, n_lanes), sn),
-            lambda pk, sn: pk, packed, sub_new)
+            lambda pk, sn: pk, rest, {g: sub_new[g] for g in rest})
+        if ground:  # a lane's ground changes only when it takes a new cell
+            ground = jax.lax.cond(
+                go & jnp.any(fin),
+                lambda pk, sn: _put_packed(pk, jnp.where(fin, sel, n_lanes), sn),
+                lambda pk, sn: pk, ground, {"fg": sub_new["fg"]})
+            packed = {**packed, **ground}
         handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
             stats.iterations + 1,
