@@ -348,6 +348,25 @@ def test_packed_lane_layout_round_trips_exactly():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_an_uneven_grounds_arrays_are_a_group_of_their_own():
+    # the event path writes a lane's ground back only when the lane takes a new cell,
+    # so the ground's arrays are packed apart ("fg"); flat ground keeps its layout
+    from ultmodel_jax import engine
+    from ultmodel_jax.sweep import make_cells, make_spec
+
+    def rows(terrain):
+        cells = make_cells(make_spec({"d_y_c": [0.0]}, P, S, terrain=terrain),
+                           np.zeros(4, np.int64))
+        return engine.lane_layout(cells, 4, DEFAULT_OPTS).rows
+
+    flat = rows(None)
+    rough = rows("rough:sigma=0.003,length=0.3,seed=1,end=20")
+    assert "fg" not in flat
+    assert rough["fg"] == 65 + 66  # the breakpoints and the heights
+    # flat ground's one height is its only ground field in the float group
+    assert {g: n for g, n in rough.items() if g != "fg"} == {**flat, "fs": flat["fs"] - 1}
+
+
 def test_put_packed_writes_the_selected_lanes_only():
     # the event lanes are written back by a select of a gather: lane idx[j] takes
     # column j of the update, an index out of range writes nothing
