@@ -514,18 +514,21 @@ def _ground(cells: Cells):
     return lambda path: path.startswith(".thresholds.terrain.")
 
 
+def _lane_packing(lanes, cells: Cells) -> _Packed:
+    return _Packed(lanes, lambda path: path.split("[")[0] in _MOVING,
+                   ground=_ground(cells))
+
+
 def lane_layout(cells: Cells, n_lanes: int, opts: SolverOptions) -> _Packed:
     """The packed layout of a pool's lanes (`Pool.packed`), for cells shaped like
     `cells`: `lane_layout(...).unpack(pool.packed)` gives the lanes (e.g. `.cell`, the
     cell each lane runs, -1 when idle)."""
-    return _Packed(_lane_shapes(cells, n_lanes, opts),
-                   lambda path: path.split("[")[0] in _MOVING, ground=_ground(cells))
+    return _lane_packing(_lane_shapes(cells, n_lanes, opts), cells)
 
 
 def _layouts(cells: Cells, n_lanes: int, opts: SolverOptions):
     lanes = _lane_shapes(cells, n_lanes, opts)
-    lane_layout = _Packed(lanes, lambda path: path.split("[")[0] in _MOVING,
-                          ground=_ground(cells))
+    lane_layout = _lane_packing(lanes, cells)
     st_layout = _Packed(jax.eval_shape(
         lambda L: _soa_step(lane_layout.unpack_soa(lane_layout.pack(L)), opts)[0], lanes),
         lane_axis=-1)

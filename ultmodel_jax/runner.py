@@ -222,12 +222,11 @@ class PoolRunner:
         return layout
 
     def _drain_key(self, q, dev, small):
-        # (the queue's leaf shapes too: a terrain's breakpoint count is one of them,
-        # and without it a second sweep on another terrain in the same process took
-        # the first one's small program and failed on its argument shapes)
-        return ("drain", small, self.queue, self.opts, dev.id,
-                str(jax.tree_util.tree_structure(q)),
-                tuple(np.shape(a) for a in jax.tree_util.tree_leaves(q)))
+        # (with the layout's key: the queue's leaf shapes too, of which a terrain's
+        # breakpoint count is one; without them a second sweep on another terrain in
+        # the same process took the first one's small program and failed on its
+        # argument shapes)
+        return ("drain", small, self.queue, dev.id) + self._layout_key(q)
 
     def _drain_extra(self, small):
         return {"lanes": small, "queue": self.queue, "opts": repr(self.opts.describe())}
