@@ -703,6 +703,8 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
     F = n_lanes + Q  # at most the runs in flight and the whole queue finish
     E, B = default_event_slots(n_lanes, opts, event_slots, event_batch)
     lane_layout, st_layout = _layouts(cells, n_lanes, opts)
+    rest_groups = tuple(g for g in lane_layout.rows if g != "fg")
+    has_ground = "fg" in lane_layout.rows
 
     def load(i):
         """Lane for queue entry `i` (idle if out of the queue), with its cell id."""
@@ -760,15 +762,30 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
             lambda a, b: jnp.where(fin.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
             fresh, sub_new)
         dest = jnp.where(fin, n_fin + rank, F)
-        return lane_layout.pack(sub_new), fin, dest, jnp.where(fin, sub.cell, -1), res
+        # (not the ground: `put_ground` takes the new cells' own from the queue)
+        return (lane_layout.pack(sub_new, rest_groups), fin, dest,
+                jnp.where(fin, sub.cell, -1), res) + (
+                    (jnp.where(fin, head + rank, -1),) if has_ground else ())
 
     def no_events(packed, st, ks, sel, valid, head, n_fin):
         # (`sub_new` is written back only where the event path ran)
-        sub = {g: jnp.zeros((m.shape[0], E), m.dtype) for g, m in packed.items()}
+        sub = {g: jnp.zeros((packed[g].shape[0], E), packed[g].dtype)
+               for g in rest_groups}
         res = jax.tree_util.tree_map(lambda o: jnp.zeros((E,) + o.shape[1:], o.dtype),
                                      out0)
         return (sub, jnp.zeros((E,), bool), jnp.full((E,), F, jnp.int32),
-                jnp.full((E,), -1, jnp.int32), res)
+                jnp.full((E,), -1, jnp.int32), res) + (
+                    (jnp.full((E,), -1, jnp.int32),) if has_ground else ())
+
+    def put_ground(ground, sel, fin, qi):
+        """The pool's ground matrix with the lanes that took a new cell (`fin`; queue
+        entry `qi`) given its ground, as `load` gives it."""
+        j = jnp.clip(qi, 0, Q - 1)
+        new = jnp.concatenate(
+            [leaf[j].reshape(E, -1).T
+             for leaf in jax.tree_util.tree_leaves(cells.thresholds.terrain)], axis=0)
+        return _put_packed({"fg": ground}, jnp.where(fin, sel, n_lanes),
+                           {"fg": new})["fg"]
 
     def body(c):
         packed, out, fin_ids, n_fin, head, stats, it, buffer = c
@@ -787,7 +804,7 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         valid = sel < n_lanes
         # the other fields are unchanged: their matrices are carried as they are
         packed = {**packed, **lane_layout.pack_soa(lanes, lane_layout.moving_groups())}
-        sub_new, fin, dest, fid, res = jax.lax.cond(
+        sub_new, fin, dest, fid, res, *qi = jax.lax.cond(
             go, events, no_events, packed, st, buffer, sel, valid, head, n_fin)
         out = jax.tree_util.tree_map(lambda o, r: o.at[dest].set(r, mode="drop"), out,
                                      res)
@@ -797,17 +814,16 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         head = jnp.minimum(head + n_done, qn)
         # (only where the event path ran: the write-back reads and writes every
         # matrix of the pool, and most iterations handle no event)
-        ground = {g: m for g, m in packed.items() if g == "fg"}
-        rest = {g: m for g, m in packed.items() if g != "fg"}
-        packed = jax.lax.cond(
+        rest = {g: packed[g] for g in rest_groups}
+        packed_rest = jax.lax.cond(
             go, lambda pk, sn: _put_packed(pk, jnp.where(valid, sel, n_lanes), sn),
-            lambda pk, sn: pk, rest, {g: sub_new[g] for g in rest})
-        if ground:  # a lane's ground changes only when it takes a new cell
-            ground = jax.lax.cond(
-                go & jnp.any(fin),
-                lambda pk, sn: _put_packed(pk, jnp.where(fin, sel, n_lanes), sn),
-                lambda pk, sn: pk, ground, {"fg": sub_new["fg"]})
-            packed = {**packed, **ground}
+            lambda pk, sn: pk, rest, sub_new)
+        if has_ground:  # a lane's ground changes only when it takes a new cell
+            packed = {**packed_rest, "fg": jax.lax.cond(
+                go & jnp.any(fin), put_ground, lambda g, *_: g, packed["fg"], sel,
+                fin, *qi)}
+        else:
+            packed = packed_rest
         handled = jnp.where(go, jnp.sum(valid), 0).astype(jnp.int64)
         stats = PoolStats(
             stats.iterations + 1,
