@@ -781,11 +781,10 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         """The pool's ground matrix with the lanes that took a new cell (`fin`; queue
         entry `qi`) given its ground, as `load` gives it."""
         j = jnp.clip(qi, 0, Q - 1)
-        new = jnp.concatenate(
-            [leaf[j].reshape(E, -1).T
-             for leaf in jax.tree_util.tree_leaves(cells.thresholds.terrain)], axis=0)
-        return _put_packed({"fg": ground}, jnp.where(fin, sel, n_lanes),
-                           {"fg": new})["fg"]
+        terrain = jax.tree_util.tree_map(lambda a: a[j], cells.thresholds.terrain)
+        # (the pool's own packing of the ground's leaves, in their order)
+        new = _Packed(terrain, moving=lambda _: False, ground=lambda _: True).pack(terrain)
+        return _put_packed({"fg": ground}, jnp.where(fin, sel, n_lanes), new)["fg"]
 
     def body(c):
         packed, out, fin_ids, n_fin, head, stats, it, buffer = c
