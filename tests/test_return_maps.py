@@ -2,6 +2,7 @@
 (the next section crossing of a simulation, to 1e-9) and their coordinates round-trip
 exactly."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -51,6 +52,21 @@ def test_map_equals_simulation(sim, section):
     x0, _ = rm.from_section(section, z, P, S)
     np.testing.assert_array_equal(np.asarray(log.x0[0]), np.asarray(x0))
 
+
+
+def test_recorded_states_are_strongly_typed(sim):
+    """A jitted function of a recorded state is traced once for it and for a NumPy copy
+    of it: the records are float64, not weakly typed (filled from the Python NaN
+    alone they were, and each such function compiled twice, e.g. a return map's
+    Jacobian checked at recorded points and at points moved by NumPy offsets)."""
+    for rec in (sim.touchdown, sim.liftoff, sim.apex):
+        assert not any(a.weak_type for a in (rec.t, rec.state, rec.phi_d))
+    traces = []
+    f = jax.jit(lambda x: traces.append(x) or 2.0 * x)
+    x = sim.apex.state[1]
+    for arg in (x, np.asarray(x), x + np.zeros(10), rm.state_to_apex(x, sim.apex.phi_d[1])):
+        f(arg)
+    assert len(traces) == 2  # (the state, and the apex point of another shape)
 
 def test_coordinates_round_trip():
     z = jnp.asarray([1.05, 0.3, 0.05, 0.1, 3.0, 3.2, 0.4, -0.5, 1.2])

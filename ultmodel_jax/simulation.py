@@ -39,10 +39,13 @@ class Events(eqx.Module):
 
     @classmethod
     def empty(cls, n):
+        # (float64 given: filled from the Python NaN alone, the records were
+        # weakly typed, and a jitted function of a recorded state compiled once for
+        # it and again for a NumPy array or a strongly typed one of the same shape)
         return cls(
-            t=jnp.full((n,), jnp.nan),
-            state=jnp.full((n, 10), jnp.nan),
-            phi_d=jnp.full((n,), jnp.nan),
+            t=jnp.full((n,), jnp.nan, jnp.float64),
+            state=jnp.full((n, 10), jnp.nan, jnp.float64),
+            phi_d=jnp.full((n,), jnp.nan, jnp.float64),
             valid=jnp.zeros((n,), bool),
         )
 
