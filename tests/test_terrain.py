@@ -232,13 +232,12 @@ def test_return_map_jacobian_through_a_touchdown_on_a_step():
     def f(z, dh):
         th = u.Thresholds(terrain=Terrain(breaks, jnp.stack([0.0 * dh, dh])))
         m = apex_map(z, p, s, th)
-        return m.z, m.result, m.x
+        return m.z, m.result, m.x_liftoff
 
-    z1, res, x1 = f(z0, -0.05)
+    _, res, td_x = f(z0, -0.05)
     assert int(res) == 0
-    # the foot landed on the lower piece, beyond the edge
-    td_x = np.asarray(apex_map(z0, p, s, u.Thresholds(terrain=Terrain.step(1.0, -0.05)))
-                      .x_liftoff)
+    # the foot landed on the lower piece, beyond the edge (the state at lift-off)
+    td_x = np.asarray(td_x)
     assert td_x[2] > 1.0 and td_x[3] == pytest.approx(-0.05, abs=1e-9)
     jz, jh = jax.jacfwd(lambda z, dh: f(z, dh)[0], argnums=(0, 1))(z0, -0.05)
     eps = 1e-6
