@@ -78,14 +78,10 @@ def test_new_values_do_not_recompile():
 
 def test_parameters_are_differentiable():
     """d(first touchdown time)/d(g) exists and matches a central difference."""
-    from ultmodel_jax.simulation import _simulate
-
     x0 = jnp.asarray(u.start_state("upright"))
-    s, t, o = u.Setpoints(), u.Thresholds(), u.SolverOptions()
 
-    def t_td(g):
-        p = u.Params(g=g)
-        return _simulate(x0, 1.2217, p, s, t, o, 1).touchdown.t[0]
+    def t_td(g):  # (the differences run the program that other tests' runs share)
+        return u.simulate(x0, u.Params(g=g), n_steps=1, phi_d0=1.2217).touchdown.t[0]
 
     d = jax.jacfwd(t_td)(9.81)
     fd = (t_td(9.81 + 1e-4) - t_td(9.81 - 1e-4)) / 2e-4
