@@ -10,7 +10,11 @@ grounds (sigma 3 mm, pieces of 0.3 m from x = 1 m): to 60 m (198 breakpoints); t
 same ground with 467 more breakpoints beyond x = 10 km, where no run gets (the same
 runs and events, 665 breakpoints: what the ground's size costs); and the default
 ground to 200 m (665 breakpoints, rough all along the runs: more edge events, what
-more events cost). Each terrain's programs are compiled (or loaded) before its first
+more events cost); and that default ground once more with a copy of it in every lane,
+as the engine ran every uneven ground before `terrain.for_cells` (and still runs a
+sweep over grounds, one per cell): it reads the one ground that all cells share
+otherwise (`engine.shared_ground`; the same steps to fall, checked). Each terrain's
+programs are compiled (or loaded) before its first
 timed run. Prints, per terrain and round, the breakpoints, microseconds per lane-hop,
 per busy lane-hop (times the lane efficiency), and the ratio of the latter to flat
 ground's in the same round."""
@@ -32,9 +36,10 @@ def main(argv=None):
     from ultmodel_jax.runner import use_all_cpu_cores
 
     use_all_cpu_cores()
+    from ultmodel_jax import sweep as sweep_module
     from ultmodel_jax.params import Params, Setpoints
     from ultmodel_jax.sweep import steps_to_fall
-    from ultmodel_jax.terrain import parse
+    from ultmodel_jax.terrain import broadcast, parse
 
     p, s = Params.preset("tuned_5.0_0.087"), Setpoints(5.0, 0.087)
     axes = {"d_y_c": "-0.02:0.02:24", "d_thetad": "-0.3:0.3:24"}
@@ -46,12 +51,22 @@ def main(argv=None):
         json.dump({"breaks": [*map(float, r60.breaks), *(1e4 + k for k in range(extra))],
                    "heights": [*map(float, r60.heights),
                                *[float(r60.heights[-1])] * extra]}, f)
-    terrains = ["flat", "step:x=3,dh=0.01", rough + ",end=60", padded, rough]
+    per_lane = rough + " (a copy per lane)"
+    terrains = ["flat", "step:x=3,dh=0.01", rough + ",end=60", padded, rough, per_lane]
     names = {padded: rough + ",end=60 + 467 beyond 10 km"}
 
     def run(t):
-        ds, st = steps_to_fall(axes, p, s, n_steps=args.steps,
-                               terrain=None if t == "flat" else t)
+        # (a copy of the ground per lane: the cells get it as `terrain.broadcast` gives
+        # it, one row per cell, as they did before `terrain.for_cells`)
+        keep = sweep_module.terrain_for_cells
+        if t == per_lane:
+            sweep_module.terrain_for_cells = broadcast
+        try:
+            ds, st = steps_to_fall(axes, p, s, n_steps=args.steps,
+                                   terrain=None if t == "flat"
+                                   else rough if t == per_lane else t)
+        finally:
+            sweep_module.terrain_for_cells = keep
         return ds, st.as_dict()
 
     for t in terrains:  # compile (or load) every terrain's programs first
@@ -64,10 +79,13 @@ def main(argv=None):
         for t in order:
             ds, d = run(t)
             busy = d["us_per_lane_hop"] * d["lane_efficiency"]
-            rows[t] = (d, busy, float((ds.steps_to_fall.values >= args.steps).mean()))
+            rows[t] = (d, busy, float((ds.steps_to_fall.values >= args.steps).mean()),
+                       ds.steps_to_fall.values)
+        if not (rows[per_lane][3] == rows[rough][3]).all():
+            raise SystemExit("the ground's copy per lane gave other steps to fall")
         for t in terrains:
-            d, busy, surv = rows[t]
-            nb = 0 if t == "flat" else parse(t).n_breaks
+            d, busy, surv, _ = rows[t]
+            nb = 0 if t == "flat" else parse(rough if t == per_lane else t).n_breaks
             ratio = busy / rows["flat"][1]
             print(f"{names.get(t, t):46s} {nb:6d} {d['us_per_lane_hop']:11.1f} "
                   f"{d['lane_efficiency']:5.3f} {busy:8.1f} {ratio:7.2f}", flush=True)

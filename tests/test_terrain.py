@@ -299,6 +299,38 @@ def test_sweep_over_step_axes_matches_simulate_per_cell():
     assert Result(int(ds.result.sel(step_dh=0.1, step_x=2.0))) == Result.FOOT_HIT_STEP
 
 
+def test_one_ground_for_every_cell_gives_the_results_of_a_copy_per_cell():
+    """A ground that every cell shares stays one copy (`terrain.for_cells`), which the
+    engine reads for all its lanes (`engine.shared_ground`) instead of a copy per
+    lane: the same results as the same ground given once per cell. (XLA fuses the
+    step's operations differently around the shared ground: on rough-ground sweeps of
+    256 and 1 024 cells the apex's vertical speed, zero by the apex's definition and
+    about 1e-15 there, differed in the last bits, by at most 8.2e-26, in 5 of 2 560
+    and 35 of 10 240 apex-state components; everything else was equal.)"""
+    from ultmodel_jax.engine import shared_ground
+    from ultmodel_jax.sweep import make_cells, make_spec, run_starts
+
+    p, s, x0, phi = _gait()
+    n = 6
+    starts = np.repeat(np.asarray(x0)[None], n, 0)
+    starts[:, 1] += np.linspace(-0.03, 0.03, n)
+    tr = Terrain.step(3.0, -0.05)
+    one, _ = run_starts(p, s, u.Thresholds(terrain=tr), starts, phi, n_steps=N, lanes=4)
+    each, _ = run_starts(p, s, u.Thresholds(terrain=T.stack([tr] * n)), starts, phi,
+                         n_steps=N, lanes=4)
+    assert set(one) == {"steps", "result", "apex_x", "apex_phi_d", "t_end"} == set(each)
+    for k in ("steps", "result", "apex_phi_d", "t_end"):
+        np.testing.assert_array_equal(one[k], each[k], err_msg=k)
+    np.testing.assert_allclose(one["apex_x"], each["apex_x"], rtol=0, atol=1e-20)
+    assert (one["steps"] >= 2).any()  # (runs that reach the step, 3 m on)
+    # the sweeps' cells: one ground unless a terrain axis gives each cell its own
+    plain = make_spec({"d_y_c": [0.0, 0.01]}, terrain="step:x=3,dh=-0.05")
+    axis = make_spec({"step_dh": [-0.05, 0.0]}, terrain="step:x=3,dh=0")
+    assert shared_ground(make_cells(plain, np.arange(2)))
+    assert not shared_ground(make_cells(axis, np.arange(2)))
+    assert not shared_ground(make_cells(make_spec({"d_y_c": [0.0]}), np.arange(1)))
+
+
 @pytest.mark.parametrize("axes,terrain,fragment", [
     ({"step_dh": "-0.1:0.1:3"}, None, "needs a step terrain"),
     ({"rough_sigma": "0:0.02:3"}, "step:x=1,dh=0", "needs a rough terrain"),

@@ -58,7 +58,7 @@ from .hybrid import (
     flight_start,
     start_check,
 )
-from .params import Params, Setpoints, Thresholds
+from .params import THRESHOLD_NAMES, Params, Setpoints, Thresholds
 from .results import Result
 from .solver import SolverOptions
 
@@ -68,7 +68,9 @@ INITIAL_DT = 1e-4  # s, first step of every run
 
 
 class Cells(eqx.Module):
-    """Per-cell inputs, each leaf with a leading cell axis."""
+    """Per-cell inputs, each leaf with a leading cell axis; except an uneven ground
+    that every cell shares (`terrain.for_cells`): `thresholds.terrain` with its
+    `(k,)` arrays as they are (`shared_ground`)."""
 
     params: Params
     setpoints: Setpoints
@@ -123,13 +125,23 @@ def _rms_norm(x):
     return jnp.sqrt(acc / x.shape[0])
 
 
+def shared_ground(cells: Cells) -> bool:
+    """Whether every cell of `cells` runs on one ground (static: the terrain's arrays
+    have no cell axis). The pool then reads that one copy in every step, not a copy
+    carried by each lane: on the default rough ground (665 breakpoints) the lanes'
+    copies took 1.6-1.7x the time per busy lane-hop (docs/benchmarks.md)."""
+    return np.ndim(cells.thresholds.terrain.breaks) == 1
+
+
 def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
     """A lane loaded with cell `i` (`cell = -1`, idle, if `i` is out of range, or not
     below `n_valid`, which may be traced)."""
     n = cells.x0.shape[0]
     j = jnp.clip(i, 0, n - 1)
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[j], tree)  # noqa: E731
-    p, s, th = take(cells.params), take(cells.setpoints), take(cells.thresholds)
+    p, s, th = take(cells.params), take(cells.setpoints), cells.thresholds
+    th = (dataclasses.replace(th, **{f: getattr(th, f)[j] for f in THRESHOLD_NAMES})
+          if shared_ground(cells) else take(th))
     x0, phi0 = cells.x0[j], cells.phi_d0[j]
     hs = start_check(flight_start(x0, 0.0, phi0, th), p, th, TRIG)
     args = _args(hs, p, s, th)
@@ -705,6 +717,17 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
     lane_layout, st_layout = _layouts(cells, n_lanes, opts)
     rest_groups = tuple(g for g in lane_layout.rows if g != "fg")
     has_ground = "fg" in lane_layout.rows
+    # One ground for every cell (`shared_ground`): the lanes read it, not their
+    # copies (group "fg", then neither read nor written back in the loop).
+    one_ground = has_ground and shared_ground(cells)
+
+    def own_ground(tree, soa=False):
+        """`tree` (lanes) with the shared ground, broadcast over its lanes."""
+        n = tree.cell.shape[-1 if soa else 0]
+        return eqx.tree_at(lambda l: l.thresholds.terrain, tree, jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(a[:, None] if soa else a[None],
+                                       a.shape + (n,) if soa else (n,) + a.shape),
+            cells.thresholds.terrain))
 
     def load(i):
         """Lane for queue entry `i` (idle if out of the queue), with its cell id."""
@@ -739,15 +762,22 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
     # cost a small kernel each, every iteration.
     def events(packed, st, ks, sel, valid, head, n_fin):
         sel_c = jnp.minimum(sel, n_lanes - 1)
-        sub_packed = _take_packed(packed, sel_c)
+        if one_ground:  # (the lanes' copies of the ground are not read)
+            sub_packed = _take_packed({g: packed[g] for g in rest_groups}, sel_c)
+            sub_packed["fg"] = jnp.zeros((packed["fg"].shape[0], E))
+        else:
+            sub_packed = _take_packed(packed, sel_c)
         st_packed = _take_packed(st_layout.pack_soa(st), sel_c)
         fs = tuple(ks[i][:, sel_c] for i in range(ks.shape[0]))
         sub = lane_layout.unpack(sub_packed)
         sub_st = st_layout.unpack(st_packed)
+        soa = lane_layout.unpack_soa(sub_packed)
+        if one_ground:
+            sub, soa = own_ground(sub), own_ground(soa, soa=True)
         # the stage increments of the selected lanes only, `(lanes, stages, 10)`
         k = rk.increments(fs, sub_st.t1 - sub_st.t0)
         sub_st = dataclasses.replace(sub_st, k=jnp.moveaxis(k, -1, 0), valid=valid)
-        soa = (lane_layout.unpack_soa(sub_packed), st_layout.unpack_soa(st_packed))
+        soa = (soa, st_layout.unpack_soa(st_packed))
         sub_new, fin = _event_update(sub, sub_st, soa, n_steps, opts)
         # a lane that was already done only needs to be reported and refilled
         was_done = sub.hs.done
@@ -789,6 +819,8 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
     def body(c):
         packed, out, fin_ids, n_fin, head, stats, it, buffer = c
         lanes = lane_layout.unpack_soa(packed)
+        if one_ground:
+            lanes = own_ground(lanes, soa=True)
         # (the stages' buffer is carried: filling a fresh one with zeros in every
         # iteration cost a few percent of it)
         st, buffer = _soa_step(lanes, opts, buffer)
@@ -817,7 +849,9 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         packed_rest = jax.lax.cond(
             go, lambda pk, sn: _put_packed(pk, jnp.where(valid, sel, n_lanes), sn),
             lambda pk, sn: pk, rest, sub_new)
-        if has_ground:  # a lane's ground changes only when it takes a new cell
+        if one_ground:
+            packed = {**packed_rest, "fg": packed["fg"]}
+        elif has_ground:  # a lane's ground changes only when it takes a new cell
             packed = {**packed_rest, "fg": jax.lax.cond(
                 go & jnp.any(fin), put_ground, lambda g, *_: g, packed["fg"], sel,
                 fin, *qi)}

@@ -51,7 +51,7 @@ from .runner import DEFAULT_LANES
 from .simulation import default_phi_d
 from .solver import SolverOptions
 from .starts import upright_state
-from .terrain import broadcast as broadcast_terrain
+from .terrain import for_cells as terrain_for_cells
 
 #: the default search box: name -> (low, high, scale). `delta` (the VPP's offset angle
 #: from the trunk axis, a controller parameter of Table I, 0 there) is searched over
@@ -215,7 +215,7 @@ def screen_gains(params: Params | None = None, setpoints: Setpoints | None = Non
         s_start = Setpoints(jnp.asarray(fr[k] * xd), s.l0_des)
         th = Thresholds(**{f: jnp.full((m,), float(getattr(thresholds, f)))
                            for f in THRESHOLD_NAMES},
-                        terrain=broadcast_terrain(thresholds.terrain, m))
+                        terrain=terrain_for_cells(thresholds.terrain, m))
         x0 = jax.vmap(upright_state)(p, s_start)
         phi = jax.vmap(default_phi_d)(x0, p, s)
         return Cells(p, s, th, x0, phi, jnp.ones((m,), bool))

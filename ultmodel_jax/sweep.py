@@ -70,7 +70,7 @@ from .starts import PAPER_STATES, START_NAMES, upright_state
 from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E402, F401
 from .sweep_store import _Progress, _touch, _wait_for  # noqa: E402
 from .terrain import AXES as TERRAIN_AXES
-from .terrain import broadcast as broadcast_terrain
+from .terrain import for_cells as terrain_for_cells
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
 SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",) + tuple(TERRAIN_AXES)
@@ -296,7 +296,7 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
             base = np.broadcast_to(np.asarray(getattr(obj, f), np.float64), (n,))
             kw[f] = np.asarray(values.get(f, base), np.float64)
         if isinstance(obj, Thresholds):
-            kw["terrain"] = broadcast_terrain(obj.terrain, n)
+            kw["terrain"] = terrain_for_cells(obj.terrain, n)
         return dataclasses.replace(obj, **kw)
 
     p = build(spec.params, PARAM_NAMES)
@@ -386,7 +386,7 @@ def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0,
                                  f"{v.shape}")
             kw[f] = np.broadcast_to(v, (n,))
         if isinstance(obj, Thresholds):
-            kw["terrain"] = broadcast_terrain(obj.terrain, n)
+            kw["terrain"] = terrain_for_cells(obj.terrain, n)
         return dataclasses.replace(obj, **kw)
 
     p = rows(params, PARAM_NAMES)
@@ -394,6 +394,10 @@ def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0,
     th = rows(thresholds, THRESHOLD_NAMES)
 
     def take(obj, idx):
+        if isinstance(obj, Thresholds) and np.ndim(obj.terrain.breaks) == 1:
+            # (one ground for every cell, `terrain.for_cells`: as it is)
+            return dataclasses.replace(obj, **{f: np.asarray(getattr(obj, f))[idx]
+                                               for f in THRESHOLD_NAMES})
         return jax.tree_util.tree_map(lambda v: np.asarray(v)[idx], obj)
 
     def build(idx):
