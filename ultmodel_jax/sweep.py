@@ -314,9 +314,19 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
         from .terrain import stack as stack_terrains
 
         fam = dict(spec.terrain_family)
-        th = dataclasses.replace(th, terrain=stack_terrains(
-            [build_terrain(fam | {TERRAIN_AXES[a][1]: float(values[a][i])
-                                  for a in t_names}) for i in range(n)]))
+        built = {}  # each distinct ground once: a rough one takes about 0.34 ms to
+        # build, and the runner builds a queue of 256 cells (its padding all cell 0's)
+        # for every call of the engine, also while the pools drain: the 64-seed sweep
+        # of docs/benchmarks.md ran 1.49-1.55 s with every cell's built, 0.24-0.26 s so
+
+        def ground(i):
+            key = tuple(float(values[a][i]) for a in t_names)
+            if key not in built:
+                names = [TERRAIN_AXES[a][1] for a in t_names]
+                built[key] = build_terrain(fam | dict(zip(names, key, strict=True)))
+            return built[key]
+
+        th = dataclasses.replace(th, terrain=stack_terrains([ground(i) for i in range(n)]))
     if spec.start == "upright":
         x0 = np.zeros((n, 10))
     else:
