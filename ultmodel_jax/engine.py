@@ -130,7 +130,7 @@ def shared_ground(cells: Cells) -> bool:
     have no cell axis). The pool then reads that one copy in every step, not a copy
     carried by each lane: on the default rough ground (665 breakpoints) the lanes'
     copies took 1.6-1.7x the time per busy lane-hop (docs/benchmarks.md)."""
-    return np.ndim(cells.thresholds.terrain.breaks) == 1
+    return terrain.one_ground(cells.thresholds.terrain)
 
 
 def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:

@@ -71,6 +71,7 @@ from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E
 from .sweep_store import _Progress, _touch, _wait_for  # noqa: E402
 from .terrain import AXES as TERRAIN_AXES
 from .terrain import for_cells as terrain_for_cells
+from .terrain import one_ground
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
 SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",) + tuple(TERRAIN_AXES)
@@ -317,7 +318,8 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
         built = {}  # each distinct ground once: a rough one takes about 0.34 ms to
         # build, and the runner builds a queue of 256 cells (its padding all cell 0's)
         # for every call of the engine, also while the pools drain: the 64-seed sweep
-        # of docs/benchmarks.md ran 1.49-1.55 s with every cell's built, 0.24-0.26 s so
+        # of docs/benchmarks.md ran 1.49-1.55 s with every cell's built, 0.24-0.26 s
+        # with each distinct one built once
 
         def ground(i):
             key = tuple(float(values[a][i]) for a in t_names)
@@ -404,7 +406,7 @@ def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0,
     th = rows(thresholds, THRESHOLD_NAMES)
 
     def take(obj, idx):
-        if isinstance(obj, Thresholds) and np.ndim(obj.terrain.breaks) == 1:
+        if isinstance(obj, Thresholds) and one_ground(obj.terrain):
             # (one ground for every cell, `terrain.for_cells`: as it is)
             return dataclasses.replace(obj, **{f: np.asarray(getattr(obj, f))[idx]
                                                for f in THRESHOLD_NAMES})

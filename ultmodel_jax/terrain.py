@@ -126,15 +126,21 @@ def broadcast(terrain: Terrain, n: int) -> Terrain:
     return Terrain(np.broadcast_to(b, (n,) + b.shape), np.broadcast_to(h, (n,) + h.shape))
 
 
+def one_ground(terrain: Terrain) -> bool:
+    """Whether `terrain` is one ground (`(k,)` arrays), not one row per cell (static:
+    the arrays' rank decides)."""
+    return np.ndim(terrain.breaks) == 1
+
 
 def for_cells(terrain: Terrain, n: int) -> Terrain:
     """The terrain of `n` cells as the sweep engine takes it (`engine.Cells`): one
-    uneven ground (`(k,)` arrays) stays as it is, the ground of every cell (the engine
-    then reads that one copy instead of carrying one per lane); flat ground, or a
-    terrain that already has one row per cell, as `broadcast` gives it."""
-    if np.ndim(terrain.breaks) == 1 and not terrain.is_flat:
+    uneven ground stays as it is, the ground of every cell (the engine then reads that
+    one copy instead of carrying one per lane); flat ground, or a terrain that already
+    has one row per cell, as `broadcast` gives it."""
+    if one_ground(terrain) and not terrain.is_flat:
         return Terrain(np.asarray(terrain.breaks), np.asarray(terrain.heights))
     return broadcast(terrain, n)
+
 
 def stack(terrains) -> Terrain:
     """One terrain per row (a leading axis), from terrains with as many breakpoints."""
