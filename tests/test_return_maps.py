@@ -53,7 +53,6 @@ def test_map_equals_simulation(sim, section):
     np.testing.assert_array_equal(np.asarray(log.x0[0]), np.asarray(x0))
 
 
-
 def test_recorded_states_are_strongly_typed(sim):
     """A jitted function of a recorded state is traced once for it and for a NumPy copy
     of it: the records are float64, not weakly typed (filled from the Python NaN
@@ -67,6 +66,7 @@ def test_recorded_states_are_strongly_typed(sim):
     for arg in (x, np.asarray(x), x + np.zeros(10), rm.state_to_apex(x, sim.apex.phi_d[1])):
         f(arg)
     assert len(traces) == 2  # (the state, and the apex point of another shape)
+
 
 def test_coordinates_round_trip():
     z = jnp.asarray([1.05, 0.3, 0.05, 0.1, 3.0, 3.2, 0.4, -0.5, 1.2])

@@ -58,7 +58,7 @@ from .hybrid import (
     flight_start,
     start_check,
 )
-from .params import THRESHOLD_NAMES, Params, Setpoints, Thresholds
+from .params import Params, Setpoints, Thresholds, take_cells
 from .results import Result
 from .solver import SolverOptions
 
@@ -139,9 +139,8 @@ def _init_lane(cells: Cells, i, opts: SolverOptions, n_valid=None) -> Lane:
     n = cells.x0.shape[0]
     j = jnp.clip(i, 0, n - 1)
     take = lambda tree: jax.tree_util.tree_map(lambda a: a[j], tree)  # noqa: E731
-    p, s, th = take(cells.params), take(cells.setpoints), cells.thresholds
-    th = (dataclasses.replace(th, **{f: getattr(th, f)[j] for f in THRESHOLD_NAMES})
-          if shared_ground(cells) else take(th))
+    p, s = take(cells.params), take(cells.setpoints)
+    th = take_cells(cells.thresholds, lambda a: a[j])  # (a shared ground as it is)
     x0, phi0 = cells.x0[j], cells.phi_d0[j]
     hs = start_check(flight_start(x0, 0.0, phi0, th), p, th, TRIG)
     args = _args(hs, p, s, th)

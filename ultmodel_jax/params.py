@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import terrain as _terrain
-from .terrain import Terrain
+from .terrain import Terrain, one_ground
 
 
 def _f64(x):
@@ -105,6 +105,16 @@ SETPOINT_NAMES = tuple(f.name for f in dataclasses.fields(Setpoints))
 THRESHOLD_NAMES = tuple(f.name for f in dataclasses.fields(Thresholds)
                         if f.name != "terrain")
 ALL_NAMES = PARAM_NAMES + SETPOINT_NAMES + THRESHOLD_NAMES
+
+
+def take_cells(thresholds: Thresholds, take) -> Thresholds:
+    """`take` (a function of one array, e.g. an index into its cell axis) applied to
+    every per-cell leaf of `thresholds`; a ground without a cell axis, the one ground
+    of every cell (`terrain.one_ground`), stays as it is."""
+    if one_ground(thresholds.terrain):
+        return dataclasses.replace(thresholds, **{f: take(getattr(thresholds, f))
+                                                  for f in THRESHOLD_NAMES})
+    return jax.tree_util.tree_map(take, thresholds)
 
 
 def stack_rows(objs):

@@ -51,6 +51,7 @@ from .params import (
     Setpoints,
     Thresholds,
     as_dict,
+    take_cells,
     validate,
     with_values,
 )
@@ -71,7 +72,6 @@ from .sweep_io import open_sweep, to_dataset, versions, write_dataset  # noqa: E
 from .sweep_store import _Progress, _touch, _wait_for  # noqa: E402
 from .terrain import AXES as TERRAIN_AXES
 from .terrain import for_cells as terrain_for_cells
-from .terrain import one_ground
 
 OFFSET_NAMES = tuple(f"d_{n}" for n in STATE_NAMES)  # additive start offsets
 SWEEPABLE = ALL_NAMES + OFFSET_NAMES + ("phi_d0",) + tuple(TERRAIN_AXES)
@@ -321,10 +321,11 @@ def make_cells(spec: SweepSpec, flat_idx: np.ndarray) -> Cells:
         # of docs/benchmarks.md ran 1.49-1.55 s with every cell's built, 0.24-0.26 s
         # with each distinct one built once
 
+        names = [TERRAIN_AXES[a][1] for a in t_names]
+
         def ground(i):
             key = tuple(float(values[a][i]) for a in t_names)
             if key not in built:
-                names = [TERRAIN_AXES[a][1] for a in t_names]
                 built[key] = build_terrain(fam | dict(zip(names, key, strict=True)))
             return built[key]
 
@@ -406,14 +407,11 @@ def run_starts(params: Params, setpoints: Setpoints, thresholds: Thresholds, x0,
     th = rows(thresholds, THRESHOLD_NAMES)
 
     def take(obj, idx):
-        if isinstance(obj, Thresholds) and one_ground(obj.terrain):
-            # (one ground for every cell, `terrain.for_cells`: as it is)
-            return dataclasses.replace(obj, **{f: np.asarray(getattr(obj, f))[idx]
-                                               for f in THRESHOLD_NAMES})
         return jax.tree_util.tree_map(lambda v: np.asarray(v)[idx], obj)
 
-    def build(idx):
-        return _cells(take(p, idx), take(s, idx), take(th, idx), x0[idx],
+    def build(idx):  # (a ground that every cell shares stays as it is)
+        th_idx = take_cells(th, lambda v: np.asarray(v)[idx])
+        return _cells(take(p, idx), take(s, idx), th_idx, x0[idx],
                       np.zeros((len(idx), 10)), phi[idx], upright=False, law=False)
 
     runner = PoolRunner(DEFAULT_OPTS if opts is None else opts, int(lanes))
