@@ -52,20 +52,14 @@ def main(argv=None):
 
     compile_cache.configure(xla=False)  # fresh engine compiles; ULTMODEL_NO_CACHE=1: off
     import numpy as np
-    from benchmark import GUESS
     from reference_model import RefParams, simulate_ref
+    from workload import basin_axes, stable_cycle
 
-    import ultmodel_jax as u
-    from ultmodel_jax.cycles import newton_fixed_point
-    from ultmodel_jax.return_maps import apex_to_state
     from ultmodel_jax.sweep import steps_to_fall
 
     n, ns = args.cells, args.steps
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    fp = newton_fixed_point(np.array(GUESS), p, s)
-    x_star, phi_star = apex_to_state(fp.z)
-    x_star = np.asarray(x_star)
-    axes = {"d_y_c": f"-0.04:0.04:{n}", "d_xd_c": f"-0.4:0.4:{n}"}
+    p, s, _, x_star, phi_star = stable_cycle()
+    axes = basin_axes(n)
     runs = []
     for name, opts in configs:
         ds, _ = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),

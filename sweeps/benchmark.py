@@ -113,28 +113,18 @@ def main(argv=None):
     compile_cache.configure(xla=False)  # fresh engine compiles; ULTMODEL_NO_CACHE=1: off
     import jax
     import numpy as np
+    from workload import basin_axes, stable_cycle  # the cycle of docs/cycles.md
 
-    import ultmodel_jax as u
-    from ultmodel_jax.cycles import newton_fixed_point
     from ultmodel_jax.results import Result
-    from ultmodel_jax.return_maps import apex_to_state
-    from ultmodel_jax.starts import STABLE_GUESS  # the stable cycle of docs/cycles.md
     from ultmodel_jax.sweep import steps_to_fall
 
     n_axis, n_steps = PRESETS[args.preset]
     gpu = jax.default_backend() != "cpu"
     lanes = args.lanes or (8192 if gpu else DEFAULT_LANES)
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-
     t = time.perf_counter()
-    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
+    p, s, fp, x_star, phi_star = stable_cycle()  # (Newton, and the cycle's apex state)
     newton_s = time.perf_counter() - t
-    if not bool(fp.converged):
-        raise SystemExit(f"Newton did not converge (residual {float(fp.residual):.2e})")
-    x_star, phi_star = apex_to_state(fp.z)
-    x_star = np.asarray(x_star)
-    h = args.half_width
-    axes = {"d_y_c": f"{-h}:{h}:{n_axis}", "d_xd_c": f"{-10 * h}:{10 * h}:{n_axis}"}
+    axes = basin_axes(n_axis, args.half_width)
     opts = solver_options(args.solver, args.rtol, args.atol)
     ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
                            n_steps=n_steps, lanes=lanes, progress=not args.json,

@@ -34,17 +34,12 @@ def main(argv=None):
 
     compile_cache.configure(xla=False)
     import numpy as np
+    from workload import basin_axes, stable_cycle
 
-    import ultmodel_jax as u
-    from ultmodel_jax.cycles import newton_fixed_point
-    from ultmodel_jax.return_maps import apex_to_state
-    from ultmodel_jax.starts import STABLE_GUESS
     from ultmodel_jax.sweep import steps_to_fall
 
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
-    x_star, phi_star = apex_to_state(fp.z)
-    axes = {"d_y_c": "-0.04:0.04:64", "d_xd_c": "-0.4:0.4:64"}
+    p, s, _, x_star, phi_star = stable_cycle()
+    axes = basin_axes(64)
     fair = runner.fair_take
     arms = {"before": (lambda remaining, devices, queue: min(queue, remaining), 512),
             "fair512": (fair, 512), "this": (fair, runner.DEFAULT_LANES)}
@@ -55,8 +50,8 @@ def main(argv=None):
             take, lanes = arms[name]
             runner.fair_take = take
             t = time.perf_counter()
-            ds, st = steps_to_fall(axes, p, s, state=np.asarray(x_star),
-                                   phi_d0=float(phi_star), n_steps=100, lanes=lanes)
+            ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=phi_star,
+                                   n_steps=100, lanes=lanes)
             wall = time.perf_counter() - t
             sf = ds.steps_to_fall.values
             ref = sf.copy() if ref is None else ref

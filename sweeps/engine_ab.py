@@ -55,19 +55,14 @@ def random_cells(E, m: int = CELLS):
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from workload import stable_cycle
 
-    import ultmodel_jax as u
-    from ultmodel_jax.cycles import newton_fixed_point
     from ultmodel_jax.params import Thresholds
-    from ultmodel_jax.return_maps import apex_to_state
     from ultmodel_jax.runner import solver_options
-    from ultmodel_jax.starts import STABLE_GUESS
 
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
-    x_star, phi = apex_to_state(fp.z)
+    p, s, _, x_star, phi = stable_cycle()
     rng = np.random.default_rng(0)
-    x0 = np.tile(np.asarray(x_star), (m, 1))
+    x0 = np.tile(x_star, (m, 1))
     x0[:, 1] += rng.uniform(-0.04, 0.04, m)
     x0[:, 5] += rng.uniform(-0.4, 0.4, m)
 

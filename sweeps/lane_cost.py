@@ -29,25 +29,20 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    import ultmodel_jax as u
     from ultmodel_jax import engine
-    from ultmodel_jax.cycles import newton_fixed_point
     from ultmodel_jax.params import Thresholds
-    from ultmodel_jax.return_maps import apex_to_state
-    from ultmodel_jax.starts import STABLE_GUESS
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from engine_ab import whole_queue
+    from workload import stable_cycle
 
-    p, s = u.Params(c=3800.0, d_vpp=0.1), u.Setpoints(2.5, 0.05)
-    fp = newton_fixed_point(np.array(STABLE_GUESS), p, s)
-    x_star, phi = apex_to_state(fp.z)
+    p, s, _, x_star, phi = stable_cycle()
     opts = solver_options("Dopri8", 1e-9, 1e-10)
     devs = jax.local_devices()
     its = args.iterations
     for lanes in (int(v) for v in args.lanes.split(",")):
         rng = np.random.default_rng(0)
-        x0 = np.tile(np.asarray(x_star), (lanes, 1))
+        x0 = np.tile(x_star, (lanes, 1))
         x0[:, 1] += rng.uniform(-0.004, 0.004, lanes)  # near the cycle: all run on
         x0[:, 5] += rng.uniform(-0.04, 0.04, lanes)
 
