@@ -51,7 +51,7 @@ def replay(length, order, lanes, tail=None, guess=None):
         busy += length[i]
         if not sorted_ and len(pend) <= tail:
             sorted_ = True
-            g = guess(np.asarray(pend), finished.copy())
+            g = guess(np.asarray(pend), finished)
             pend = [pend[k] for k in np.argsort(g, kind="stable")]
         if pend:
             j = pend.pop()
