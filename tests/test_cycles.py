@@ -18,7 +18,12 @@ import pytest
 
 import ultmodel_jax as u
 from ultmodel_jax import starts
-from ultmodel_jax.cycles import CycleResult, cycle_sensitivity, find_limit_cycle
+from ultmodel_jax.cycles import (
+    CycleResult,
+    cycle_sensitivity,
+    find_cycles,
+    find_limit_cycle,
+)
 from ultmodel_jax.return_maps import apex_to_state
 
 P, S = u.Params(c=3800.0), u.Setpoints(2.5, 0.05)
@@ -141,3 +146,16 @@ def test_new_values_do_not_recompile_newton(cycle):
                           z0=cycle.z)
     assert c2.result == CycleResult.CONVERGED
     assert n + cycles.LOADS["newton"] >= 1 and cycles.TRACES["newton"] == n
+
+
+def test_the_multi_start_search_runs_newtons_program_for_any_number_of_starts(cycle):
+    # the search runs each start through the one Newton program of a single solve: a
+    # start at the cycle gives it bit for bit, and no number of starts compiles
+    from ultmodel_jax import cycles
+
+    n, programs = cycles.TRACES["newton"], len(cycles._COMPILED)
+    for k in (1, 2):
+        found = find_cycles(P, S, n_starts=k, guesses=[GUESS])
+        same = [c for c in found if np.array_equal(c.z, cycle.z)]
+        assert len(same) == 1 and np.array_equal(same[0].multipliers, cycle.multipliers)
+    assert cycles.TRACES["newton"] == n and len(cycles._COMPILED) == programs

@@ -47,9 +47,10 @@ def test_figures_bad_selection(tmp_path, capsys):
 def test_fixed_point_cli_finds_the_cycle_at_the_papers_point(capsys):
     # `fixed-point` without a guess runs the wide multi-start (`find_cycles`): at the
     # paper's point (5.0, 0.087), Table I gains, it finds a cycle (the narrow sampler it
-    # used before found none there with its default starts). 17 starts: the size of
-    # the figures' search above, whose compiled program this reuses; with so few
-    # starts a seed may find none, which must then be said plainly (exit 3).
+    # used before found none there with its default starts). 17 starts, as the
+    # figures' search above (the starts run one by one through Newton's one program,
+    # so any number shares it); with so few starts a seed may find none, which must
+    # then be said plainly (exit 3).
     from ultmodel_jax.return_maps import return_map
 
     found = None

@@ -6,8 +6,8 @@ implicit function theorem.
 - `newton_fixed_point(z0, ...)`: `optimistix.Newton` (Jacobian by `jax.jacfwd`, LU
   solve by lineax) from one guess;
 - `find_limit_cycle(params, setpoints, z0=... | x0=... | n_starts=...)`: from a guess,
-  from the state after simulating some steps, or by a multi-start search (`lax.map`
-  over the starts);
+  from the state after simulating some steps, or by a multi-start search (Newton's
+  one program from each start);
 - `find_cycles(params, setpoints, n_starts=...)`: every distinct cycle of a
   multi-start Newton (one sampler, `_wide_guesses`, serves both searches);
 - `cycle_sensitivity`, `continue_cycle`, `continue_grid`: in `continuation` (the
@@ -108,7 +108,7 @@ def newton_fixed_point(z0, params: Params | None = None, setpoints: Setpoints | 
 # two Python callbacks, and no cache stores a program with callbacks
 # (docs/developer.md).
 #: how often each program was traced (in this process)
-TRACES = {"newton": 0, "multi_newton": 0, "posture": 0, "effort": 0, "speed": 0,
+TRACES = {"newton": 0, "posture": 0, "effort": 0, "speed": 0,
           "rough_hits": 0, "tune_objective": 0, "sensitivity": 0, "tangent": 0}
 #: how often each program was loaded whole from the program cache (no tracing)
 LOADS = {name: 0 for name in TRACES}
@@ -170,17 +170,18 @@ def _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_ste
 
 def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
                         max_steps):
-    """Newton from every row of `Z0`, one after the other in one program (`lax.map`;
-    see `_program`). Not `jax.vmap`: batched, a `cond` inside the solves runs both of
-    its branches for every start, and with the return maps' segments in a `lax.scan`
-    a branch not taken handed non-finite values to a linear solve inside the
-    derivative of diffrax's event root finder, whose check then raised (measured at
-    the paper's point, Table I gains, 17 wide starts)."""
-    static = (section, opts, float(tol), int(max_steps))
-    return _program("multi_newton", static,
-                    lambda Z, p, s, t: jax.lax.map(lambda z: _newton(z, p, s, t, *static),
-                                                   Z),
-                    (jnp.asarray(Z0, jnp.float64), params, setpoints, thresholds))
+    """Newton from every row of `Z0`, one after the other, each through Newton's one
+    program (`_solve_newton`); the results stacked row by row. One program for any
+    number of starts, and the one a single solve uses, so a search compiles nothing
+    that `find_limit_cycle` from a guess has not. (It ran as a program of its own, the
+    solves in a `lax.map`, which compiled for 2.4x as long as Newton alone and anew for
+    each number of starts; `jax.vmap` is no option: batched, a `cond` inside the solves
+    runs both of its branches for every start, and with the return maps' segments in a
+    `lax.scan` a branch not taken handed non-finite values to a linear solve inside the
+    derivative of diffrax's event root finder, whose check then raised.)"""
+    fps = [_solve_newton(z, params, setpoints, thresholds, section, opts, tol, max_steps)
+           for z in np.asarray(Z0, np.float64)]
+    return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *fps)
 
 
 @dataclasses.dataclass
