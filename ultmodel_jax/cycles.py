@@ -174,8 +174,8 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     program (`_solve_newton`); the results stacked row by row. One program for any
     number of starts, and the one a single solve uses, so a search compiles nothing
     that `find_limit_cycle` from a guess has not. (It ran as a program of its own, the
-    solves in a `lax.map`, which compiled for 2.4x as long as Newton alone and anew for
-    each number of starts; `jax.vmap` is no option: batched, a `cond` inside the solves
+    solves in a `lax.map`: as long to compile as Newton's, and compiled anew for each
+    number of starts; `jax.vmap` is no option: batched, a `cond` inside the solves
     runs both of its branches for every start, and with the return maps' segments in a
     `lax.scan` a branch not taken handed non-finite values to a linear solve inside the
     derivative of diffrax's event root finder, whose check then raised.)"""
