@@ -181,7 +181,7 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     derivative of diffrax's event root finder, whose check then raised.)"""
     fps = [_solve_newton(z, params, setpoints, thresholds, section, opts, tol, max_steps)
            for z in np.asarray(Z0, np.float64)]
-    return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *fps)
+    return jax.tree_util.tree_map(lambda *a: np.stack(a), *fps)
 
 
 @dataclasses.dataclass
@@ -372,7 +372,6 @@ def _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_ste
     Z0 = _wide_guesses(n_starts, params, setpoints, np.random.default_rng(seed))
     if len(guesses):
         Z0 = np.concatenate([np.asarray(guesses, float).reshape(-1, 9), Z0])
-    Z0 = jnp.asarray(Z0)
     fps = _solve_multi_newton(Z0, params, setpoints, thresholds, "apex", opts, tol,
                               max_steps)
     out = []
