@@ -17,6 +17,9 @@ step a fall ended in), `jit_s`, `run_s`, `lane_efficiency`, `survivor_fraction`,
 all devices at once, times the engine's stage evaluations per hop; with
 `ratio_vs_vector_field`), `scipy_us_per_lane_hop` (tests/reference_model.py, DOP853
 at the same rtol 1e-9 / atol 1e-10, serial, on a subsample) and `ratio_vs_scipy`.
+With `--numba` (`pip install -e '.[bench]'`) the same cells run right after the engine
+on a parallel compiled loop of the same method (`sweeps/numba_loop.py`): `numba_us_per_hop`,
+`ratio_numba_vs_engine` and the fractions of cells whose steps and results agree.
 The engine runs the sweeps' default, Dopri8; `--solver Tsit5 --rtol 1e-11 --atol
 1e-12` runs it with another diffrax solver and tolerances (the SciPy reference stays
 at 1e-9 / 1e-10).
@@ -86,6 +89,38 @@ def vector_field_floor(x_star, phi_star, p, s, lanes, reps=2000):
     return 1e9 * best / (reps * lanes * len(devs))
 
 
+def numba_baseline(ds, x_star, phi_star, n_steps, args, d):
+    """The same cells on the parallel compiled loop (`sweeps/numba_loop.py`, all CPU
+    cores), run right after the engine: its time per hop, the engine's speed-up over
+    it, and the cells whose steps to fall and result agree with the engine's."""
+    import numpy as np
+    from numba_loop import param_vector, run_cells
+    from reference_model import RefParams
+
+    from ultmodel_jax.results import Result
+
+    if args.solver != "Dopri8":
+        raise SystemExit("--numba: the loop is Dopri8 (the engine's default solver)")
+    dy, dv = ds.d_y_c.values, ds.d_xd_c.values
+    x0 = np.repeat(np.asarray(x_star, float)[None], dy.size * dv.size, 0)
+    x0[:, 1] += np.repeat(dy, dv.size)  # (row-major, the sweep's grid)
+    x0[:, 5] += np.tile(dv, dy.size)
+    rp = RefParams(c=3800.0, d_vpp=0.1, xd_c_des=2.5, l0_des=0.05)
+    r, compile_s, run_s = run_cells(x0, float(phi_star), param_vector(rp), n_steps,
+                                    args.rtol, args.atol)
+    steps = ds.steps_to_fall.values.ravel()
+    labels = np.array([Result(int(c)).label for c in ds.result.values.ravel()])
+    us = 1e6 * run_s / max(r["hops"], 1)
+    return {"numba_us_per_hop": us, "numba_run_s": run_s, "numba_compile_s": compile_s,
+            "numba_threads": r["threads"], "numba_hops": r["hops"],
+            "numba_step_attempts_per_hop": r["attempts"] / max(r["hops"], 1),
+            "numba_event_steps_per_hop": r["located"] / max(r["hops"], 1),
+            "numba_survivor_fraction": float(np.mean(r["steps"] >= n_steps)),
+            "numba_steps_agree": float(np.mean(r["steps"] == steps)),
+            "numba_results_agree": float(np.mean(r["result"] == labels)),
+            "ratio_numba_vs_engine": us / d["us_per_lane_hop"]}
+
+
 def main(argv=None):
     from ultmodel_jax.runner import (
         DEFAULT_LANES,
@@ -104,6 +139,10 @@ def main(argv=None):
                     help="the engine's solver (diffrax), default Dopri8 (the sweeps')")
     ap.add_argument("--rtol", type=float, default=1e-9)
     ap.add_argument("--atol", type=float, default=1e-10)
+    ap.add_argument("--numba", action="store_true",
+                    help="also run the same cells on a parallel compiled loop of the "
+                         "same method (sweeps/numba_loop.py; needs numba), right after "
+                         "the engine")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -210,6 +249,8 @@ def main(argv=None):
         "scipy_rtol": SCIPY_RTOL,
         "scipy_atol": SCIPY_ATOL,
     }
+    if args.numba:
+        out.update(numba_baseline(ds, x_star, phi_star, n_steps, args, d))
     if args.json:
         print(json.dumps(out))
     else:
