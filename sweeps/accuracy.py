@@ -52,8 +52,8 @@ def main(argv=None):
 
     compile_cache.configure(xla=False)  # fresh engine compiles; ULTMODEL_NO_CACHE=1: off
     import numpy as np
-    from reference_model import RefParams, simulate_ref
-    from workload import basin_axes, stable_cycle
+    from reference_model import simulate_ref
+    from workload import basin_axes, reference_params, stable_cycle
 
     from ultmodel_jax.sweep import steps_to_fall
 
@@ -66,7 +66,7 @@ def main(argv=None):
                               n_steps=ns, lanes=64, opts=opts)
         runs.append((name, opts, ds))
     ds = runs[0][2]
-    rp = RefParams(c=3800.0, d_vpp=0.1, xd_c_des=2.5, l0_des=0.05)
+    rp = reference_params()
     ref_steps = np.zeros((n, n), int)
     ref_apex = np.full((n, n, 10), np.nan)
     for i in range(n):

@@ -95,19 +95,15 @@ def numba_baseline(ds, x_star, phi_star, n_steps, args, d):
     it, and the cells whose steps to fall and result agree with the engine's."""
     import numpy as np
     from numba_loop import param_vector, run_cells
-    from reference_model import RefParams
+    from workload import grid_starts, reference_params
 
     from ultmodel_jax.results import Result
 
     if args.solver != "Dopri8":
         raise SystemExit("--numba: the loop is Dopri8 (the engine's default solver)")
-    dy, dv = ds.d_y_c.values, ds.d_xd_c.values
-    x0 = np.repeat(np.asarray(x_star, float)[None], dy.size * dv.size, 0)
-    x0[:, 1] += np.repeat(dy, dv.size)  # (row-major, the sweep's grid)
-    x0[:, 5] += np.tile(dv, dy.size)
-    rp = RefParams(c=3800.0, d_vpp=0.1, xd_c_des=2.5, l0_des=0.05)
-    r, compile_s, run_s = run_cells(x0, float(phi_star), param_vector(rp), n_steps,
-                                    args.rtol, args.atol)
+    x0 = grid_starts(x_star, ds.d_y_c.values, ds.d_xd_c.values)
+    r, compile_s, run_s = run_cells(x0, float(phi_star), param_vector(reference_params()),
+                                    n_steps, args.rtol, args.atol)
     steps = ds.steps_to_fall.values.ravel()
     labels = np.array([Result(int(c)).label for c in ds.result.values.ravel()])
     us = 1e6 * run_s / max(r["hops"], 1)
@@ -172,9 +168,10 @@ def main(argv=None):
     survivors = float(np.mean(sf >= n_steps))
 
     # SciPy reference on a subsample of the same cells (serial, same tolerances)
-    from reference_model import RefParams, simulate_ref
+    from reference_model import simulate_ref
+    from workload import reference_params
 
-    rp = RefParams(c=3800.0, d_vpp=0.1, xd_c_des=2.5, l0_des=0.05)
+    rp = reference_params()
     rng = np.random.default_rng(0)
     flat = rng.choice(sf.size, size=min(args.scipy_cells, sf.size), replace=False)
     hops, t_ref, agree = 0, 0.0, 0

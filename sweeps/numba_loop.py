@@ -369,33 +369,20 @@ def run_cells(x0, phi_d0, P, n_steps, rtol=1e-9, atol=1e-10, event_tol=1e-12,
     return out, compile_s, run_s
 
 
-def basin_cells(n_axis, half_width=0.04):
-    """The benchmark's cells (`sweeps/workload.py`'s basin map, row-major like the
-    sweep's grid): `(x0 (n, 10), phi_d0, RefParams, d_y_c, d_xd_c)`."""
-    from reference_model import RefParams
-    from workload import stable_cycle
-
-    _, _, _, x_star, phi_star = stable_cycle()
-    h = half_width
-    dy = np.linspace(-h, h, n_axis)
-    dv = np.linspace(-10 * h, 10 * h, n_axis)
-    x0 = np.repeat(np.asarray(x_star, float)[None], n_axis * n_axis, 0)
-    x0[:, 1] += np.repeat(dy, n_axis)
-    x0[:, 5] += np.tile(dv, n_axis)
-    return x0, phi_star, RefParams(c=3800.0, d_vpp=0.1, xd_c_des=2.5, l0_des=0.05), dy, dv
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", choices=("tiny", "small", "full", "gpu"), default="full")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    sys.path.insert(0, os.path.join(HERE, "..", "tests"))
     from benchmark import PRESETS
+    from workload import basin_axes, grid_starts, reference_params, stable_cycle
+
+    from ultmodel_jax.sweep import parse_axis
 
     n_axis, n_steps = PRESETS[args.preset]
-    x0, phi, rp, _, _ = basin_cells(n_axis)
-    out, compile_s, run_s = run_cells(x0, phi, param_vector(rp), n_steps)
+    _, _, _, x_star, phi = stable_cycle()
+    x0 = grid_starts(x_star, *(parse_axis(k, v) for k, v in basin_axes(n_axis).items()))
+    out, compile_s, run_s = run_cells(x0, phi, param_vector(reference_params()), n_steps)
     d = {"preset": args.preset, "cells": len(x0), "hops": out["hops"],
          "compile_s": compile_s, "run_s": run_s,
          "us_per_hop": 1e6 * run_s / max(out["hops"], 1),

@@ -31,3 +31,30 @@ def basin_axes(n: int, half_width: float = 0.04) -> dict:
     in +-10 `half_width` (m/s) (the full preset: `basin_axes(64)`)."""
     h = half_width
     return {"d_y_c": f"{-h}:{h}:{n}", "d_xd_c": f"{-10 * h}:{10 * h}:{n}"}
+
+
+def reference_params():
+    """The cycle's parameters for the tests' independent SciPy model
+    (`tests/reference_model.py`'s `RefParams`), which the scripts' baselines run."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..",
+                                    "tests"))
+    from reference_model import RefParams
+
+    from ultmodel_jax.starts import STABLE_PARAMS, STABLE_SETPOINT
+
+    return RefParams(**STABLE_PARAMS, xd_c_des=STABLE_SETPOINT[0],
+                     l0_des=STABLE_SETPOINT[1])
+
+
+def grid_starts(x_star, d_y_c, d_xd_c):
+    """The basin map's start states, `(len(d_y_c) * len(d_xd_c), 10)`, row-major like
+    the sweep's grid: the cycle's apex state with each offset of height and speed."""
+    import numpy as np
+
+    x0 = np.repeat(np.asarray(x_star, float)[None], len(d_y_c) * len(d_xd_c), 0)
+    x0[:, 1] += np.repeat(np.asarray(d_y_c, float), len(d_xd_c))
+    x0[:, 5] += np.tile(np.asarray(d_xd_c, float), len(d_y_c))
+    return x0
