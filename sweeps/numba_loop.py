@@ -54,7 +54,8 @@ def param_vector(p) -> np.ndarray:
 
 
 def tableau():
-    """Dopri8's `(a (13, 13) lower-triangular, c (14,), e (14,))`, diffrax's numbers."""
+    """Dopri8's `(a (13, 13) lower-triangular, e (14,))`, diffrax's numbers (the stage
+    times are not needed: the model's vector field does not depend on time)."""
     import diffrax
 
     from ultmodel_jax import rk
@@ -63,12 +64,12 @@ def tableau():
     a = np.zeros((13, 13))
     for i, row in enumerate(t.a):
         a[i, :len(row)] = row
-    return a, np.array((0.0,) + tuple(t.c)), np.array(t.e)
+    return a, np.array(t.e)
 
 
 def build():
     """The compiled `run(x0 (n, 10), phi_d0 (n,), P, n_steps, rtol, atol, event_tol,
-    max_steps, a, c, e) -> (steps, codes, t_end, attempts, located)` (numba)."""
+    max_steps, a, e) -> (steps, codes, t_end, attempts, located)` (numba)."""
     import numba as nb
 
     @nb.njit(cache=False, inline="always")
@@ -157,7 +158,7 @@ def build():
         return f[6]
 
     @nb.njit(cache=False, inline="always")
-    def step(x, f0, h, P, phi_d, stance, a, c, e, K, y, ytmp, err_out, with_err):
+    def step(x, f0, h, P, phi_d, stance, a, e, K, y, ytmp, err_out, with_err):
         """One Dopri8 step of `h` from `x` (`f0` its vector field): `y`, the stages
         in `K`; with `with_err`, the error vector in `err_out`."""
         for j in range(10):
@@ -179,7 +180,7 @@ def build():
                 err_out[j] = h * acc
 
     @nb.njit(cache=False)
-    def run_cell(x_in, phi_d0, P, n_steps, rtol, atol, event_tol, max_steps, a, c, e):
+    def run_cell(x_in, phi_d0, P, n_steps, rtol, atol, event_tol, max_steps, a, e):
         x = x_in.copy()
         y, ytmp, err = np.empty(10), np.empty(10), np.empty(10)
         f0 = np.empty(10)
@@ -200,7 +201,7 @@ def build():
             t_lim = t_phase + P[18]
             t1 = min(t + dt, t_lim)
             h = t1 - t
-            step(x, f0, h, P, phi_d, stance, a, c, e, K, y, ytmp, err, True)
+            step(x, f0, h, P, phi_d, stance, a, e, K, y, ytmp, err, True)
             attempts += 1
             seg += 1
             if seg > max_steps:
@@ -265,7 +266,7 @@ def build():
                     sg = sn
                 tau = sg * h
                 for _ in range(20):
-                    step(x, f0, tau, P, phi_d, stance, a, c, e, Kl, yl, ytmp, err,
+                    step(x, f0, tau, P, phi_d, stance, a, e, Kl, yl, ytmp, err,
                          False)
                     located += 1
                     gt = event_value(i, yl, P)
@@ -326,7 +327,7 @@ def build():
                 gp[i] = event_value(i, x, P)
 
     @nb.njit(parallel=True, cache=False)
-    def run(x0, phi_d0, P, n_steps, rtol, atol, event_tol, max_steps, a, c, e):
+    def run(x0, phi_d0, P, n_steps, rtol, atol, event_tol, max_steps, a, e):
         n = x0.shape[0]
         td = np.zeros(n, np.int64)
         codes = np.zeros(n, np.int64)
@@ -335,7 +336,7 @@ def build():
         loc = np.zeros(n, np.int64)
         for i in nb.prange(n):
             r = run_cell(x0[i], phi_d0[i], P, n_steps, rtol, atol, event_tol, max_steps,
-                         a, c, e)
+                         a, e)
             td[i], codes[i], t_end[i], att[i], loc[i] = r
         return td, codes, t_end, att, loc
 
@@ -343,23 +344,23 @@ def build():
 
 
 def run_cells(x0, phi_d0, P, n_steps, rtol=1e-9, atol=1e-10, event_tol=1e-12,
-              max_steps=4096, run=None):
+              max_steps=4096):
     """`(result dict, compile_s, run_s)` of the loop on the cells `x0` `(n, 10)`:
     `steps` (steps to fall: touchdowns after the first), `result` (labels), `t_end`,
     `hops` (steps + the step a fall ended in), `attempts` (step attempts), `located`
     (steps re-taken to locate events)."""
     import numba
 
-    a, c, e = tableau()
+    a, e = tableau()
     x0 = np.ascontiguousarray(x0, np.float64)
     phi_d0 = np.ascontiguousarray(np.broadcast_to(phi_d0, (x0.shape[0],)), np.float64)
     t = time.perf_counter()
-    run = run or build()
-    run(x0[:1], phi_d0[:1], P, 1, rtol, atol, event_tol, max_steps, a, c, e)
+    run = build()
+    run(x0[:1], phi_d0[:1], P, 1, rtol, atol, event_tol, max_steps, a, e)
     compile_s = time.perf_counter() - t
     t = time.perf_counter()
     td, codes, t_end, att, loc = run(x0, phi_d0, P, int(n_steps), rtol, atol, event_tol,
-                                     int(max_steps), a, c, e)
+                                     int(max_steps), a, e)
     run_s = time.perf_counter() - t
     steps = np.maximum(td - 1, 0)
     hops = int(np.sum(steps + (codes != 0)))
