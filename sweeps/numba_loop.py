@@ -20,7 +20,7 @@ VPP), its events and checks those of the spec, for flat ground: the benchmark's.
 runs the benchmark's basin map (`sweeps/workload.py`) on it alone and prints the time
 per hop; `python sweeps/benchmark.py --numba` runs it right after the engine on the
 same cells and reports both, with the ratio and the cells whose steps to fall agree.
-Needs `numba` (`pip install numba`; not a dependency of the package).
+Needs numba (`pip install -e '.[bench]'`; not a dependency of the package).
 """
 
 from __future__ import annotations
@@ -116,9 +116,13 @@ def build():
         out[9] = -moment / J
 
     @nb.njit(cache=False, inline="always")
+    def leg_vector(x, P):
+        """The leg from the foot to the hip, `(rlx, rly)`."""
+        return (x[0] - P[3] * math.sin(x[4]) - x[2], x[1] - P[3] * math.cos(x[4]) - x[3])
+
+    @nb.njit(cache=False, inline="always")
     def leg_length(x, P):
-        rlx = x[0] - P[3] * math.sin(x[4]) - x[2]
-        rly = x[1] - P[3] * math.cos(x[4]) - x[3]
+        rlx, rly = leg_vector(x, P)
         return math.sqrt(rlx * rlx + rly * rly)
 
     @nb.njit(cache=False, inline="always")
@@ -147,12 +151,10 @@ def build():
         if i == 2:
             return -f[4] if x[4] > 0 else f[4]
         if i == 3:
-            d = P[3]
-            s, co = math.sin(x[4]), math.cos(x[4])
-            rlx, rly = x[0] - d * s - x[2], x[1] - d * co - x[3]
-            drx = f[0] - d * co * f[4] - f[2]
-            dry = f[1] + d * s * f[4] - f[3]
-            return (rlx * drx + rly * dry) / math.sqrt(rlx * rlx + rly * rly)
+            rlx, rly = leg_vector(x, P)
+            drx = f[0] - P[3] * math.cos(x[4]) * f[4] - f[2]
+            dry = f[1] + P[3] * math.sin(x[4]) * f[4] - f[3]
+            return (rlx * drx + rly * dry) / leg_length(x, P)
         if i == 4:
             return f[3]
         return f[6]

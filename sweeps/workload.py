@@ -39,8 +39,9 @@ def reference_params():
     import os
     import sys
 
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..",
-                                    "tests"))
+    tests = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests")
+    if tests not in sys.path:
+        sys.path.insert(0, tests)
     from reference_model import RefParams
 
     from ultmodel_jax.starts import STABLE_PARAMS, STABLE_SETPOINT
