@@ -7,7 +7,8 @@ Each version runs in its own fresh cache folder (`ULTMODEL_CACHE_DIR`), each com
 as a new process (`python -m ultmodel_jax ...` of that version's folder, Python
 start-up included), in this order: the default sweep (cold, then warm), a sweep of
 another grid and other values (warm), the README's fixed-point command (cold, then
-warm: the caches filled by the first run), a fixed-point at other values (warm) and,
+warm: the caches filled by the first run), a fixed-point at other values (warm), the
+bare `fixed-point` (the multi-start search on defaults, warm) and,
 with `--tune`, the default `tune` (cold) and a `tune` at a new set-point (warm).
 `--baseline REV`: the same for `git archive REV` of this repository, run from a
 temporary folder, one version right after the other.
@@ -38,6 +39,7 @@ COMMANDS = [
     ("fixed-point at other values, warm",
      FP[:1] + ["--xd-des", "2.45", "--l0-des", "0.05", "--set", "c=3790", "--set",
                "d_vpp=0.1", "--z0", Z0]),
+    ("fixed-point, no guess (64 starts), warm", ["fixed-point"]),
 ]
 TUNE = [
     ("tune, cold", ["tune", "--json"]),

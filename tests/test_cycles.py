@@ -13,6 +13,7 @@ References and tolerances:
   at c +- 0.5 Nm/rad: relative error <= 1e-4 (entries > 1e-3 of the largest).
 """
 
+import jax
 import numpy as np
 import pytest
 
@@ -159,3 +160,25 @@ def test_the_multi_start_search_runs_newtons_program_for_any_number_of_starts(cy
         same = [c for c in found if np.array_equal(c.z, cycle.z)]
         assert len(same) == 1 and np.array_equal(same[0].multipliers, cycle.multipliers)
     assert cycles.TRACES["newton"] == n and len(cycles._COMPILED) == programs
+
+
+def test_the_multi_start_search_in_threads_gives_the_bits_of_one_after_the_other(cycle):
+    # the starts after the first run in threads (one per core by default): the same
+    # bits, NaNs and result codes of the starts that fail included, as one by one
+    from ultmodel_jax import cycles
+    from ultmodel_jax.solver import with_defaults
+
+    p, s, t, opts = with_defaults(P, S, None, None)
+    Z0 = np.concatenate([np.asarray(GUESS, float)[None],
+                         cycles._wide_guesses(3, p, s, np.random.default_rng(1))])
+    one = cycles._solve_multi_newton(Z0, p, s, t, "apex", opts, 1e-11, 30, threads=1)
+    many = cycles._solve_multi_newton(Z0, p, s, t, "apex", opts, 1e-11, 30, threads=3)
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many),
+                    strict=True):
+        assert np.asarray(a).shape[0] == 4
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.array_equal(np.asarray(one.z)[0], cycle.z)
+    with pytest.raises(ValueError, match="threads must be at least 1"):
+        cycles._solve_multi_newton(Z0, p, s, t, "apex", opts, 1e-11, 30, threads=0)
+    with pytest.raises(ValueError, match="n_starts must be at least 1"):
+        find_cycles(P, S, n_starts=0)

@@ -16,8 +16,10 @@ implicit function theorem.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import enum
+import os
 import threading
 
 import equinox as eqx
@@ -168,19 +170,46 @@ def _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_ste
                     (jnp.asarray(z0, jnp.float64), params, setpoints, thresholds))
 
 
+def _cpu_cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
 def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
-                        max_steps):
-    """Newton from every row of `Z0`, one after the other, each through Newton's one
-    program (`_solve_newton`); the results stacked row by row. One program for any
-    number of starts, and the one a single solve uses, so a search compiles nothing
-    that `find_limit_cycle` from a guess has not. (It ran as a program of its own, the
-    solves in a `lax.map`: as long to compile as Newton's, and compiled anew for each
-    number of starts; `jax.vmap` is no option: batched, a `cond` inside the solves
-    runs both of its branches for every start, and with the return maps' segments in a
-    `lax.scan` a branch not taken handed non-finite values to a linear solve inside the
-    derivative of diffrax's event root finder, whose check then raised.)"""
-    fps = [_solve_newton(z, params, setpoints, thresholds, section, opts, tol, max_steps)
-           for z in np.asarray(Z0, np.float64)]
+                        max_steps, threads=None):
+    """Newton from every row of `Z0`, each through Newton's one program
+    (`_solve_newton`); the results stacked row by row. One program for any number of
+    starts, and the one a single solve uses, so a search compiles nothing that
+    `find_limit_cycle` from a guess has not. The first start runs in the calling
+    thread (it compiles or loads the program), the others in `threads` threads
+    (default: one per CPU core this process may use; 1: one after the other): JAX
+    runs a compiled program without holding Python's lock, so the solves run side by
+    side, with the same bits as one after the other (the 64 starts of `ultmodel
+    fixed-point` in 0.52 of the time on 2 cores, `sweeps/multistart_benchmark.py`).
+    (It ran as a program of its own, the solves in a `lax.map`: as long to compile as
+    Newton's, and compiled anew for each number of starts; `jax.vmap` is no option:
+    batched, a `cond` inside the solves runs both of its branches for every start,
+    and with the return maps' segments in a `lax.scan` a branch not taken handed
+    non-finite values to a linear solve inside the derivative of diffrax's event root
+    finder, whose check then raised.)"""
+    Z0 = np.asarray(Z0, np.float64)
+    threads = _cpu_cores() if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+
+    def solve(z):
+        return jax.block_until_ready(
+            _solve_newton(z, params, setpoints, thresholds, section, opts, tol,
+                          max_steps))
+
+    fps = [solve(Z0[0])]
+    if threads == 1 or len(Z0) < 3:
+        fps += [solve(z) for z in Z0[1:]]
+    else:
+        with concurrent.futures.ThreadPoolExecutor(
+                min(threads, len(Z0) - 1), thread_name_prefix="ultmodel-newton") as ex:
+            fps += list(ex.map(solve, Z0[1:]))
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *fps)
 
 
@@ -369,7 +398,10 @@ def _search(params, setpoints, thresholds, n_starts, seed, guesses, tol, max_ste
     counted by why (the map's result label at the last iterate, or
     "newton_not_converged")."""
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
-    Z0 = _wide_guesses(n_starts, params, setpoints, np.random.default_rng(seed))
+    if int(n_starts) < 0 or (int(n_starts) == 0 and not len(guesses)):
+        raise ValueError(f"n_starts must be at least 1 (or 0 with guesses), got {n_starts}")
+    Z0 = _wide_guesses(n_starts, params, setpoints, np.random.default_rng(seed)).reshape(
+        -1, 9)
     if len(guesses):
         Z0 = np.concatenate([np.asarray(guesses, float).reshape(-1, 9), Z0])
     fps = _solve_multi_newton(Z0, params, setpoints, thresholds, "apex", opts, tol,
