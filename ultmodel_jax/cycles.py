@@ -207,9 +207,12 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     if threads == 1 or len(Z0) < 3:
         fps += [solve(z) for z in Z0[1:]]
     else:
-        with concurrent.futures.ThreadPoolExecutor(
-                min(threads, len(Z0) - 1), thread_name_prefix="ultmodel-newton") as ex:
+        ex = concurrent.futures.ThreadPoolExecutor(
+            min(threads, len(Z0) - 1), thread_name_prefix="ultmodel-newton")
+        try:
             fps += list(ex.map(solve, Z0[1:]))
+        finally:  # (interrupted: the starts not yet begun are dropped, not waited for)
+            ex.shutdown(wait=False, cancel_futures=True)
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *fps)
 
 
