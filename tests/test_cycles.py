@@ -135,6 +135,15 @@ def test_continuation_follows_a_stable_cycle():
     # second step, at other values, ran the first step's (none new if this process
     # had it)
     assert cycles.TRACES["tangent"] + cycles.LOADS["tangent"] - programs <= 1
+    # over a grid the legs run side by side in threads: the same bits as one by one
+    from ultmodel_jax.cycles import continue_grid
+
+    xs, ls = [2.5, 2.51], [0.049, 0.05, 0.051]
+    one = continue_grid(c0, xs, ls, STABLE_P, S, threads=1)
+    two = continue_grid(c0, xs, ls, STABLE_P, S, threads=2)
+    assert int(one.converged.sum()) >= 4
+    for v in one.data_vars:
+        np.testing.assert_array_equal(one[v].values, two[v].values)
 
 
 def test_new_values_do_not_recompile_newton(cycle):

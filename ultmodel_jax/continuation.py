@@ -17,7 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cycles import CycleResult, LimitCycle, _program, _solve_newton, _to_cycle
+from .cycles import (
+    CycleResult,
+    LimitCycle,
+    _map_threads,
+    _program,
+    _solve_newton,
+    _to_cycle,
+)
 from .params import (
     PARAM_NAMES,
     SETPOINT_NAMES,
@@ -186,16 +193,19 @@ def continue_cycle(cycle: LimitCycle, name: str, values, params: Params | None =
 def continue_grid(cycle: LimitCycle, xd_values, l0_values, params: Params | None = None,
                   setpoints: Setpoints | None = None,
                   thresholds: Thresholds | None = None,
-                  opts: SolverOptions | None = None, tol: float = 1e-11):
+                  opts: SolverOptions | None = None, tol: float = 1e-11,
+                  threads: int | None = None):
     """Follow a converged cycle over the `(xd_c_des, l0_des)` grid.
 
     The cycle (computed at `setpoints`) is first continued to the nearest grid point,
     then along `l0_des` through that point's column (both ways), then from each column
     point along `xd_c_des` (both ways), each leg by `continue_cycle` (IFT predictor,
     Newton corrector, step halving); a leg stops where the family is lost (a fold, a
-    fall in the cycle or a jump). Returns an `xarray.Dataset` over `(xd_c_des, l0_des)`
-    with `spectral_radius` (NaN where no cycle was reached), `stable`, `converged`,
-    `period` and the fixed point `z` (section coordinates)."""
+    fall in the cycle or a jump). The legs of each stage run side by side in `threads`
+    threads (default: one per CPU core; the same bits as one after the other).
+    Returns an `xarray.Dataset` over `(xd_c_des, l0_des)` with `spectral_radius` (NaN
+    where no cycle was reached), `stable`, `converged`, `period` and the fixed point
+    `z` (section coordinates)."""
     import xarray as xr
 
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
@@ -242,17 +252,21 @@ def continue_grid(cycle: LimitCycle, xd_values, l0_values, params: Params | None
                target if name == "l0_des" else s.l0_des)
     put(i0, j0, c)
     column = {j0: c}
-    for js in (range(j0 + 1, len(ls)), range(j0 - 1, -1, -1)):
-        js = list(js)
-        for j, cj in zip(js, leg(c, "l0_des", ls[js], sp(xs[i0], ls[j0])), strict=False):
+    # the legs of each stage are independent: they run side by side (`threads`)
+    legs = [list(js) for js in (range(j0 + 1, len(ls)), range(j0 - 1, -1, -1))]
+    s0 = sp(xs[i0], ls[j0])
+    got = _map_threads(lambda js: leg(c, "l0_des", ls[js], s0), legs, threads)
+    for js, cs in zip(legs, got, strict=True):
+        for j, cj in zip(js, cs, strict=False):
             if put(i0, j, cj):
                 column[j] = cj
-    for j, cj in column.items():
-        for is_ in (range(i0 + 1, len(xs)), range(i0 - 1, -1, -1)):
-            is_ = list(is_)
-            for i, ci in zip(is_, leg(cj, "xd_c_des", xs[is_], sp(xs[i0], ls[j])),
-                             strict=False):
-                put(i, j, ci)
+    rows = [(j, list(is_)) for j in column
+            for is_ in (range(i0 + 1, len(xs)), range(i0 - 1, -1, -1))]
+    got = _map_threads(lambda r: leg(column[r[0]], "xd_c_des", xs[r[1]],
+                                     sp(xs[i0], ls[r[0]])), rows, threads)
+    for (j, is_), cs in zip(rows, got, strict=True):
+        for i, ci in zip(is_, cs, strict=False):
+            put(i, j, ci)
     ok = np.isfinite(R)
     return xr.Dataset(
         {"spectral_radius": (("xd_c_des", "l0_des"), R),

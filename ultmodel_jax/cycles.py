@@ -116,6 +116,7 @@ TRACES = {"newton": 0, "posture": 0, "effort": 0, "speed": 0,
 LOADS = {name: 0 for name in TRACES}
 _JITTED = {}  # (name, static configuration) -> jitted function
 _COMPILED = {}  # (name, static, argument tree and types) -> compiled program
+_SIG_LOCKS = {}  # the same keys -> the lock its first compile holds
 _LOCK = threading.Lock()
 
 
@@ -150,15 +151,22 @@ def _program(name, static, fn, args):
     sig = (name, static, tree, device.id,
            tuple((leaf.shape, str(leaf.dtype), leaf.weak_type) for leaf in leaves))
     compiled = _COMPILED.get(sig)
-    if compiled is None:  # (two threads may both compile it: the first one is kept)
-        # (a static part without a stable text, an object shown by its address: no
-        # disk cache)
-        compiled, loaded = compile_cache.compile_program(
-            f"cycles.{name}", jitted, args, device, compile_cache.stable_text(static),
-            disk=" at 0x" not in repr(static))
+    if compiled is None:
+        # (threads that ask for one program at once, the multi-start search's or the
+        # continuation's: one compiles or loads it, the others wait for it)
         with _LOCK:
-            LOADS[name] += loaded
-            compiled = _COMPILED.setdefault(sig, compiled)
+            sig_lock = _SIG_LOCKS.setdefault(sig, threading.Lock())
+        with sig_lock:
+            compiled = _COMPILED.get(sig)
+            if compiled is None:
+                # (a static part without a stable text, an object shown by its
+                # address: no disk cache)
+                compiled, loaded = compile_cache.compile_program(
+                    f"cycles.{name}", jitted, args, device,
+                    compile_cache.stable_text(static), disk=" at 0x" not in repr(static))
+                with _LOCK:
+                    LOADS[name] += loaded
+                    _COMPILED[sig] = compiled
     return compiled(*args)
 
 
@@ -186,7 +194,7 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     (default: one per CPU core this process may use; 1: one after the other): JAX
     runs a compiled program without holding Python's lock, so the solves run side by
     side, with the same bits as one after the other (the 64 starts of `ultmodel
-    fixed-point` in 0.52 of the time on 2 cores, `sweeps/multistart_benchmark.py`).
+    fixed-point` in 0.51 of the time on 2 cores, `sweeps/threads_benchmark.py`).
     (It ran as a program of its own, the solves in a `lax.map`: as long to compile as
     Newton's, and compiled anew for each number of starts; `jax.vmap` is no option:
     batched, a `cond` inside the solves runs both of its branches for every start,
@@ -194,8 +202,7 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     non-finite values to a linear solve inside the derivative of diffrax's event root
     finder, whose check then raised.)"""
     Z0 = np.asarray(Z0, np.float64)
-    threads = _cpu_cores() if threads is None else int(threads)
-    if threads < 1:
+    if threads is not None and int(threads) < 1:
         raise ValueError(f"threads must be at least 1, got {threads}")
 
     def solve(z):
@@ -203,17 +210,28 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
             _solve_newton(z, params, setpoints, thresholds, section, opts, tol,
                           max_steps))
 
-    fps = [solve(Z0[0])]
-    if threads == 1 or len(Z0) < 3:
-        fps += [solve(z) for z in Z0[1:]]
-    else:
-        ex = concurrent.futures.ThreadPoolExecutor(
-            min(threads, len(Z0) - 1), thread_name_prefix="ultmodel-newton")
-        try:
-            fps += list(ex.map(solve, Z0[1:]))
-        finally:  # (interrupted: the starts not yet begun are dropped, not waited for)
-            ex.shutdown(wait=False, cancel_futures=True)
+    fps = [solve(Z0[0])] + _map_threads(solve, Z0[1:], threads)
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *fps)
+
+
+def _map_threads(fn, items, threads=None) -> list:
+    """`[fn(item) for item in items]`, run in `threads` threads (default: one per CPU
+    core this process may use; 1: in this thread, one after the other), the results
+    in the order of `items`. For compiled programs (`_program`), which JAX runs
+    without holding Python's lock. Interrupted, the items not yet begun are dropped,
+    not waited for."""
+    items = list(items)
+    threads = _cpu_cores() if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+    if threads == 1 or len(items) < 2:
+        return [fn(a) for a in items]
+    ex = concurrent.futures.ThreadPoolExecutor(min(threads, len(items)),
+                                               thread_name_prefix="ultmodel")
+    try:
+        return list(ex.map(fn, items))
+    finally:
+        ex.shutdown(wait=False, cancel_futures=True)
 
 
 @dataclasses.dataclass
