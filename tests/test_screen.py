@@ -89,3 +89,10 @@ def test_screen_cells_equal_simulate_and_survivors_have_cycles():
     lean = PostureBand(mean_min=-0.3, mean_max=-0.05, theta_min=-0.6, theta_max=0.1)
     kept = sc.screen_cycles(res, u.Params(), S, posture=lean, posture_slack=0.0)
     assert [c.index for c in kept] == [c.index for c in cands]
+    # the survivors run side by side in threads: the same candidates, bit for bit,
+    # as one after the other
+    one = sc.screen_cycles(res, u.Params(), S, threads=1)
+    assert [c.index for c in one] == [c.index for c in cands]
+    for a, b in zip(one, cands, strict=True):
+        assert np.array_equal(a.cycle.z, b.cycle.z) and a.speed == b.speed
+        assert np.array_equal(a.cycle.multipliers, b.cycle.multipliers)

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cycles import CycleResult, LimitCycle, _with_posture, find_limit_cycle
+from .cycles import CycleResult, LimitCycle, _map_threads, _with_posture, find_limit_cycle
 from .engine import Cells
 from .params import (
     PARAM_NAMES,
@@ -277,36 +277,42 @@ def screen_cycles(screen: Screen, params: Params | None = None,
                   setpoints: Setpoints | None = None, thresholds: Thresholds | None = None,
                   *, max_survivors: int = 64, opts: SolverOptions | None = None,
                   posture: PostureBand | None = None,
-                  posture_slack: float = POSTURE_SLACK) -> list:
+                  posture_slack: float = POSTURE_SLACK, threads: int | None = None) -> list:
     """Newton (apex section) from the last apex state of each survivor (at most
     `max_survivors`, those of the slowest start first: a survivor may have several);
     the converged cycles as `Candidate`s, sorted by spectral radius. `posture`: only
     the survivors whose posture over one return from that state lies in the band
-    widened by `posture_slack` rad on every side go on to Newton."""
+    widened by `posture_slack` rad on every side go on to Newton. The survivors run
+    side by side in `threads` threads (default: one per CPU core; 1: one after the
+    other; the same bits)."""
     from .tuning import cycle_speed
 
     params = Params() if params is None else params
     setpoints = Setpoints() if setpoints is None else setpoints
     thresholds = Thresholds() if thresholds is None else thresholds
     opts = SolverOptions() if opts is None else opts
-    out = []
-    for i in screen.survivors()[:max_survivors]:
+
+    def candidate(i):
         k = int(np.flatnonzero(screen.result[i] == Result.COMPLETED)[0])
         gains = screen.gains(int(i))
         p = dataclasses.replace(params, **{n: jnp.asarray(v) for n, v in gains.items()})
         z0 = np.asarray(to_section("apex", jnp.asarray(screen.apex_x[i, k]),
                                    jnp.asarray(screen.apex_phi_d[i, k])))
         if not np.all(np.isfinite(z0)):
-            continue
+            return None
         if posture is not None and not _widened(posture, posture_slack).contains(
                 cycle_posture(z0, p, setpoints, thresholds, opts=opts)):
-            continue
+            return None
         cyc = find_limit_cycle(p, setpoints, thresholds, z0=z0, opts=opts)
         if cyc.result != CycleResult.CONVERGED:
-            continue
+            return None
         speed = cycle_speed(cyc.z, p, setpoints, thresholds, opts)
-        out.append(Candidate(index=int(i), gains=gains, cycle=cyc, speed=speed))
-    return sorted(out, key=lambda c: c.cycle.spectral_radius)
+        return Candidate(index=int(i), gains=gains, cycle=cyc, speed=speed)
+
+    # (the survivors side by side, one thread per CPU core: the same bits)
+    found = _map_threads(candidate, screen.survivors()[:max_survivors], threads)
+    return sorted((c for c in found if c is not None),
+                  key=lambda c: c.cycle.spectral_radius)
 
 
 def screen_and_tune(params: Params, setpoints: Setpoints, thresholds: Thresholds | None
