@@ -34,6 +34,7 @@ def main(argv=None):
 
     import ultmodel_jax as u
     from ultmodel_jax import compile_cache, cycles
+    from ultmodel_jax.runner import cpu_cores
     from ultmodel_jax.solver import with_defaults
     from ultmodel_jax.starts import STABLE_GUESS
 
@@ -60,7 +61,7 @@ def main(argv=None):
     stable = cycles.find_limit_cycle(p_st, s_st, z0=STABLE_GUESS)
     cycles.continue_grid(stable, xs[:2], ls[:2], p_st, s_st)
     prepare_s = time.perf_counter() - t0
-    cores = cycles._cpu_cores()
+    cores = cpu_cores()
     out = {"cores": cores, "starts": args.starts, "grid_shape": [len(xs), len(ls)],
            "prepare_s": prepare_s, "jax": jax.__version__}
     same = True

@@ -709,9 +709,9 @@ def _atlas_workers(n):
 
     if jax.default_backend() != "cpu":
         return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
-    return max(1, min(8, cores))
+    from .runner import cpu_cores
+
+    return max(1, min(8, cpu_cores()))
 
 
 def cmd_atlas(args):

@@ -19,7 +19,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import enum
-import os
 import threading
 
 import equinox as eqx
@@ -178,12 +177,6 @@ def _solve_newton(z0, params, setpoints, thresholds, section, opts, tol, max_ste
                     (jnp.asarray(z0, jnp.float64), params, setpoints, thresholds))
 
 
-def _cpu_cores() -> int:
-    """The CPU cores this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
-
-
 def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
                         max_steps, threads=None):
     """Newton from every row of `Z0`, each through Newton's one program
@@ -220,8 +213,10 @@ def _map_threads(fn, items, threads=None) -> list:
     in the order of `items`. For compiled programs (`_program`), which JAX runs
     without holding Python's lock. Interrupted, the items not yet begun are dropped,
     not waited for."""
+    from .runner import cpu_cores
+
     items = list(items)
-    threads = _cpu_cores() if threads is None else int(threads)
+    threads = cpu_cores() if threads is None else int(threads)
     if threads < 1:
         raise ValueError(f"threads must be at least 1, got {threads}")
     if threads == 1 or len(items) < 2:

@@ -34,6 +34,12 @@ def solver_options(name: str, rtol: float = 1e-9, atol: float = 1e-10) -> Solver
     return SolverOptions(solver=getattr(diffrax, name)(), rtol=rtol, atol=atol)
 
 
+def cpu_cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+
+
 def use_all_cpu_cores():
     """Split the host CPU into one JAX device per core (sweeps run one lane pool per
     device) unless the user set XLA_FLAGS' device count, and let XLA:CPU's vectoriser
@@ -47,9 +53,7 @@ def use_all_cpu_cores():
         return
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-            os.cpu_count() or 1)
-        flags += f" --xla_force_host_platform_device_count={n}"
+        flags += f" --xla_force_host_platform_device_count={cpu_cores()}"
     if "xla_cpu_prefer_vector_width" not in flags:
         flags += " --xla_cpu_prefer_vector_width=512"
     os.environ["XLA_FLAGS"] = flags.strip()
