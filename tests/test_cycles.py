@@ -144,6 +144,8 @@ def test_continuation_follows_a_stable_cycle():
     assert int(one.converged.sum()) >= 4
     for v in one.data_vars:
         np.testing.assert_array_equal(one[v].values, two[v].values)
+    with pytest.raises(ValueError, match="threads must be at least 1, got 0"):
+        continue_grid(c0, xs, ls, STABLE_P, S, threads=0)
 
 
 def test_new_values_do_not_recompile_newton(cycle):

@@ -23,6 +23,7 @@ from .cycles import (
     _map_threads,
     _program,
     _solve_newton,
+    _thread_count,
     _to_cycle,
 )
 from .params import (
@@ -211,8 +212,7 @@ def continue_grid(cycle: LimitCycle, xd_values, l0_values, params: Params | None
     params, setpoints, thresholds, opts = with_defaults(params, setpoints, thresholds, opts)
     if cycle.result != CycleResult.CONVERGED:
         raise ValueError("continue_grid needs a converged cycle")
-    if threads is not None and int(threads) < 1:
-        raise ValueError(f"threads must be at least 1, got {threads}")
+    threads = _thread_count(threads)  # (checked before the first leg runs)
     xs = np.asarray(xd_values, float)
     ls = np.asarray(l0_values, float)
     for name, a in (("xd_values", xs), ("l0_values", ls)):

@@ -195,8 +195,7 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     non-finite values to a linear solve inside the derivative of diffrax's event root
     finder, whose check then raised.)"""
     Z0 = np.asarray(Z0, np.float64)
-    if threads is not None and int(threads) < 1:
-        raise ValueError(f"threads must be at least 1, got {threads}")
+    threads = _thread_count(threads)  # (checked before the first start runs)
 
     def solve(z):
         return jax.block_until_ready(
@@ -207,18 +206,24 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *fps)
 
 
+def _thread_count(threads) -> int:
+    """`threads` as a count (None: one per CPU core this process may use)."""
+    from .runner import cpu_cores
+
+    n = cpu_cores() if threads is None else int(threads)
+    if n < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+    return n
+
+
 def _map_threads(fn, items, threads=None) -> list:
     """`[fn(item) for item in items]`, run in `threads` threads (default: one per CPU
     core this process may use; 1: in this thread, one after the other), the results
     in the order of `items`. For compiled programs (`_program`), which JAX runs
     without holding Python's lock. Interrupted, the items not yet begun are dropped,
     not waited for."""
-    from .runner import cpu_cores
-
     items = list(items)
-    threads = cpu_cores() if threads is None else int(threads)
-    if threads < 1:
-        raise ValueError(f"threads must be at least 1, got {threads}")
+    threads = _thread_count(threads)
     if threads == 1 or len(items) < 2:
         return [fn(a) for a in items]
     ex = concurrent.futures.ThreadPoolExecutor(min(threads, len(items)),
