@@ -174,7 +174,7 @@ def test_the_multi_start_search_runs_newtons_program_for_any_number_of_starts(cy
 
 
 def test_the_multi_start_search_in_threads_gives_the_bits_of_one_after_the_other(cycle):
-    # the starts after the first run in threads (one per core by default): the same
+    # the starts run in threads (one per core by default): the same
     # bits, NaNs and result codes of the starts that fail included, as one by one
     from ultmodel_jax import cycles
     from ultmodel_jax.solver import with_defaults

@@ -182,9 +182,9 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     """Newton from every row of `Z0`, each through Newton's one program
     (`_solve_newton`); the results stacked row by row. One program for any number of
     starts, and the one a single solve uses, so a search compiles nothing that
-    `find_limit_cycle` from a guess has not. The first start runs in the calling
-    thread (it compiles or loads the program), the others in `threads` threads
-    (default: one per CPU core this process may use; 1: one after the other): JAX
+    `find_limit_cycle` from a guess has not. The starts run in `threads` threads
+    (`_map_threads`; default: one per CPU core this process may use; 1: one after the
+    other; the first to ask for the program compiles or loads it, `_program`): JAX
     runs a compiled program without holding Python's lock, so the solves run side by
     side, with the same bits as one after the other (the 64 starts of `ultmodel
     fixed-point` in 0.51 of the time on 2 cores, `sweeps/threads_benchmark.py`).
@@ -194,15 +194,12 @@ def _solve_multi_newton(Z0, params, setpoints, thresholds, section, opts, tol,
     and with the return maps' segments in a `lax.scan` a branch not taken handed
     non-finite values to a linear solve inside the derivative of diffrax's event root
     finder, whose check then raised.)"""
-    Z0 = np.asarray(Z0, np.float64)
-    threads = _thread_count(threads)  # (checked before the first start runs)
-
     def solve(z):
         return jax.block_until_ready(
             _solve_newton(z, params, setpoints, thresholds, section, opts, tol,
                           max_steps))
 
-    fps = [solve(Z0[0])] + _map_threads(solve, Z0[1:], threads)
+    fps = _map_threads(solve, np.asarray(Z0, np.float64), threads)
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *fps)
 
 
