@@ -22,7 +22,11 @@ on a parallel compiled loop of the same method (`sweeps/numba_loop.py`): `numba_
 `ratio_numba_vs_engine` and the fractions of cells whose steps and results agree.
 The engine runs the sweeps' default, Dopri8; `--solver Tsit5 --rtol 1e-11 --atol
 1e-12` runs it with another diffrax solver and tolerances (the SciPy reference stays
-at 1e-9 / 1e-10).
+at 1e-9 / 1e-10). A drained pool moves into fewer lanes only where that program is at
+hand (this process or the program cache) or the drain lasts `runner.DRAIN_AFTER_S`
+(2 s), so on a fresh machine the full preset's short drain does not shrink;
+`--prime` runs the sweep once first, unmeasured, getting those programs, as on a
+machine that has run longer drains before (`shrinks` says how many pools shrank).
 """
 
 from __future__ import annotations
@@ -139,6 +143,10 @@ def main(argv=None):
                     help="also run the same cells on a parallel compiled loop of the "
                          "same method (sweeps/numba_loop.py; needs numba), right after "
                          "the engine")
+    ap.add_argument("--prime", action="store_true",
+                    help="run the sweep once first, unmeasured, with the drained pools' "
+                    "programs got at the first drain (`runner.DRAIN_AFTER_S` 0), so that "
+                    "the measured run has them at hand")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -161,6 +169,15 @@ def main(argv=None):
     newton_s = time.perf_counter() - t
     axes = basin_axes(n_axis, args.half_width)
     opts = solver_options(args.solver, args.rtol, args.atol)
+    if args.prime:
+        from ultmodel_jax import runner
+
+        after, runner.DRAIN_AFTER_S = runner.DRAIN_AFTER_S, 0.0
+        try:
+            steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
+                          n_steps=n_steps, lanes=lanes, progress=False, opts=opts)
+        finally:
+            runner.DRAIN_AFTER_S = after
     ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
                            n_steps=n_steps, lanes=lanes, progress=not args.json,
                            opts=opts)

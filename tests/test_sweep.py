@@ -451,9 +451,13 @@ def test_a_pool_drains_only_into_lane_counts_whose_bits_match():
     assert engine.default_event_slots(512, DEFAULT_OPTS)[0] == 128
     assert engine.default_event_slots(256, DEFAULT_OPTS)[0] == 128
     assert engine.default_event_slots(8192, DEFAULT_OPTS)[0] == 2048
-    assert runner.drain_lanes(512) == 64 and runner.drain_lanes(128) == 16
-    for lanes in (64, 96, 100, 8):  # 8 lanes (fewer than 16), or not a multiple of 64
-        assert runner.drain_lanes(lanes) is None
+    # half the lanes, then an eighth: each at least 16 lanes and a multiple of 8
+    assert runner.DRAIN_DIVISORS == (2, 8)
+    assert runner.drain_lanes(512) == (256, 64) and runner.drain_lanes(256) == (128, 32)
+    assert runner.drain_lanes(128) == (64, 16)
+    assert runner.drain_lanes(64) == (32,) and runner.drain_lanes(96) == (48,)
+    for lanes in (100, 24, 8):  # not a multiple of 16, or fewer than 32 lanes
+        assert runner.drain_lanes(lanes) == ()
 
 
 def test_the_small_pools_program_is_kept_per_terrain_shape():
@@ -488,7 +492,7 @@ def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     from ultmodel_jax import runner
 
     monkeypatch.setattr(runner, "ITERATIONS_PER_CALL", 64)  # the host looks often
-    monkeypatch.setattr(runner, "DRAIN_DIVISOR", 2)  # 64 lanes drain into 32
+    monkeypatch.setattr(runner, "DRAIN_DIVISORS", (2,))  # 64 lanes drain into 32
     axes = {"xd_c_des": "3.6:6:7", "l0_des": "0.06:0.1:5"}  # 35 cells
     p = u.Params.preset("tuned_5.0_0.087")
     for name in ("DRAIN_AFTER_S", "DRAIN_PREPARE_S"):  # never
@@ -511,6 +515,27 @@ def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     again, st2 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
     assert st2.shrinks == 1 and st2.programs_compiled == 0
     _identical(plain, again)
+    # in two steps (into 32, then 16 lanes): the same bits, fewer idle lane-steps
+    # again; the 32-lane program at hand, the 16-lane one compiled
+    monkeypatch.setattr(runner, "DRAIN_DIVISORS", (2, 4))
+    monkeypatch.setattr(runner, "DRAIN_AFTER_S", 0.0)
+    two, st4 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
+    assert st4.shrinks == 2 and st4.programs_compiled == 1
+    _identical(plain, two)
+    assert st4.busy_lane_iterations == st0.busy_lane_iterations
+    assert st4.lane_iterations < st1.lane_iterations
+    # runs that fit into the smallest pool at once go there in one step (both
+    # programs at hand now): 10 cells, all in flight at the first look
+    few_axes = {"xd_c_des": "3.6:6:5", "l0_des": "0.06:0.1:2"}
+    few, st5 = steps_to_fall(few_axes, p, S, n_steps=30, lanes=64)
+    assert st5.shrinks == 1 and st5.programs_compiled == 0
+    monkeypatch.setattr(runner, "DRAIN_AFTER_S", float("inf"))
+    monkeypatch.setattr(runner, "DRAIN_PREPARE_S", float("inf"))
+    few_plain, st6 = steps_to_fall(few_axes, p, S, n_steps=30, lanes=64)
+    assert st6.shrinks == 0 and (few_plain.steps_to_fall.values == 30).any()
+    _identical(few_plain, few)
+    for name in ("DRAIN_AFTER_S", "DRAIN_PREPARE_S"):  # at once again
+        monkeypatch.setattr(runner, name, 0.0)
     # a shrink that cannot be prepared is skipped: the pool drains unshrunk
 
     def broken(*_):

@@ -4,22 +4,21 @@ lane refill.
 `simulate` solves each segment with `diffrax.diffeqsolve`; under `vmap` every lane then
 waits for the slowest lane of every segment, and for the slowest run of the batch. The
 engine instead runs a single `lax.while_loop` whose body is *one solver step for every
-lane*: an explicit RK step (its stages in a loop) on the tableau of the chosen
-diffrax solver (`rk.step`; sweeps default to Dopri8, or e.g. Tsit5, Dopri5), diffrax's
+lane*: an explicit RK step (its stages in a loop) on the tableau of the chosen diffrax
+solver (`rk.step`; sweeps default to Dopri8, or e.g. Tsit5, Dopri5), diffrax's
 `PIDController.adapt_step_size`, and event detection by sign change, computed for all
 lanes at once in struct-of-arrays layout (`_soa_step`). A lane whose step crossed an
 event (1-4 % per iteration) waits, state frozen, until enough lanes wait (part of the
-event buffer, or every running lane); then they are gathered into the small buffer,
-where `optimistix.Newton` locates each event on the solver's dense interpolant, the
-event time and state are polished on a fresh step to it (`_polish_event`), the
-transition is applied, and a lane whose run finished (fall or N steps) writes its
-result and takes the next cell of the queue. The pool is carried packed (`_Packed`: a
-few `(rows, lanes)` matrices, the fields the plain step moves apart from the rest), so
-that gathering and scattering the event lanes are a few operations, not one per field.
-So no lane idles while work is left (lane-use efficiency is reported; waiting
-lane-steps count as idle), and the costly event work is paid neither by every lane
-nor in every iteration. A waiting lane re-evaluates the same step (same inputs, same
-result).
+event buffer, or a quarter of the running lanes); then they are gathered into the small
+buffer, where `optimistix.Newton` locates each event on the solver's dense interpolant,
+the event time and state are polished on a fresh step to it (`_polish_event`), the
+transition is applied, and a lane whose run finished (fall or N steps) writes its result
+and takes the next cell of the queue. The pool is carried packed (`_Packed`: a few
+`(rows, lanes)` matrices, the fields the plain step moves apart from the rest), so that
+gathering and scattering the event lanes are a few operations, not one per field. So no
+lane idles while work is left (lane-use efficiency is reported; waiting lane-steps count
+as idle), and the costly event work is paid neither by every lane nor in every
+iteration. A waiting lane re-evaluates the same step (same inputs, same result).
 
 Transitions use `hybrid.apply_transition`, the same code as `simulate`. Every lane's
 arithmetic depends only on its own cell: steps to fall and result codes do not depend
@@ -457,7 +456,8 @@ def run_pool(cells: Cells, n_steps, n_lanes: int, opts: SolverOptions,
 
     A lane whose step crossed an event (about 1 % of lanes per iteration with Tsit5,
     4 % with Dopri8) waits, with its state frozen, until `event_batch` lanes wait or
-    every running lane waits (defaults: `default_event_slots`); then up to
+    a quarter of the running lanes (`EVENT_SHARE`; defaults: `default_event_slots`);
+    then up to
     `event_slots` of them get event handling at once. Waiting never changes a lane's
     arithmetic, only when its event is handled; a waiting lane
     re-evaluates its (identical) step, and those lane-steps count as idle.
@@ -705,6 +705,15 @@ def _put_packed(packed, idx, sub):
     return {g: jnp.where(hit[None, :], sub[g][:, slot], m) for g, m in packed.items()}
 
 
+# The event path runs once this share of the running lanes waits (a quarter), or the
+# batch (`default_event_slots`), whichever is fewer. With 1 (every running lane, the
+# rule before 2026-12-25) the lanes wait longer as a pool empties: on the benchmark's
+# full preset 4.2-4.7 % of the lane-iterations waited, 2.6-2.7 % with a quarter, in
+# the same time (`sweeps/sweep_end_ab.py`; docs/benchmarks.md "The end of a sweep"). It
+# changes when a lane's event is handled, never its arithmetic (the same bits).
+EVENT_SHARE = 4
+
+
 def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event_batch):
     cells = queue.cells
     qn, ids = queue.n, queue.ids
@@ -828,7 +837,10 @@ def _pool_advance(pool, queue, n_steps, max_iterations, opts, event_slots, event
         lanes = _plain_update(lanes, st)
         n_need = jnp.sum(need)
         n_active = jnp.sum(lanes.cell >= 0)
-        go = (n_need >= B) | ((n_need > 0) & (n_need >= n_active))
+        # the event path runs once `B` lanes wait, or a quarter of the running ones
+        # (`EVENT_SHARE`: all of them once fewer than 4 run)
+        go = (n_need > 0) & (n_need >= jnp.minimum(
+            B, (n_active + EVENT_SHARE - 1) // EVENT_SHARE))
         # the lanes of the event path (out of range: an empty slot)
         (sel,) = jnp.nonzero(need, size=E, fill_value=n_lanes)
         valid = sel < n_lanes

@@ -109,7 +109,13 @@ DEFAULT_LANES = 256  # lanes per device: on this 2-core CPU a lane-iteration cos
 # lane efficiency 0.90-0.92 against 0.87, sweeps/drain_ab.py); a run's bits do not
 # depend on it
 ITERATIONS_PER_CALL = 2048  # solver iterations per call of the compiled pool step
-DRAIN_DIVISOR = 8  # a drained pool moves into lanes // 8 lanes (32 of the default 256)
+DRAIN_DIVISORS = (2, 8)  # a drained pool moves into lanes // 2 lanes, then lanes // 8
+# (128, then 32 of the default 256; straight into 32 where its runs fit): on the
+# benchmark's full preset, with the event path's quarter (`engine.EVENT_SHARE`), lane
+# efficiency 0.917-0.930 against 0.875-0.881 with one step into an eighth and every
+# running lane, run time 0.995 (0.852-1.204) of it; the tuned preset's sweep 0.953
+# (`sweeps/sweep_end_ab.py`; docs/benchmarks.md "The end of a sweep"); one more
+# program per machine
 DRAIN_AFTER_S = 2.0  # s a device's pool has drained (queue empty) before it shrinks
 # where the smaller pool's program has to be compiled (about as long as the pool's own,
 # once per machine: a short drain would not pay it back; the default sweep's drains in
@@ -120,15 +126,14 @@ DRAIN_PREPARE_S = 0.25  # s of draining after which a helper thread gets that pr
 DRAIN_ITERATIONS = 256  # solver iterations per call while a pool drains, before it shrinks
 
 
-def drain_lanes(lanes: int) -> int | None:
-    """The lane count a drained pool of `lanes` lanes moves into, or None (no shrink:
-    that would be fewer than `engine.MIN_EVENT_SLOTS` (16) lanes, or `lanes` is not a
-    multiple of 8 times the divisor; from 16 lanes up a run's bits were measured not to
-    depend on the lane count, see `engine.default_event_slots`)."""
-    small = lanes // DRAIN_DIVISOR
-    if small < engine.MIN_EVENT_SLOTS or lanes % (8 * DRAIN_DIVISOR):
-        return None
-    return small
+def drain_lanes(lanes: int) -> tuple[int, ...]:
+    """The lane counts a drained pool of `lanes` lanes moves into, one after the other
+    (`lanes // d` for the `DRAIN_DIVISORS`), without those under
+    `engine.MIN_EVENT_SLOTS` (16) lanes or that are not a multiple of 8 (from 16
+    lanes up a run's bits were measured not to depend on the lane count, see
+    `engine.default_event_slots`); empty: no shrink."""
+    return tuple(lanes // d for d in DRAIN_DIVISORS
+                 if lanes // d >= engine.MIN_EVENT_SLOTS and not lanes % (8 * d))
 
 
 def fair_take(remaining: int, devices: int, queue: int) -> int:
@@ -152,10 +157,12 @@ class PoolRunner:
     is driven by a host thread: it tops its queue up from the pending cells, runs up to
     `iterations` solver iterations per call, and reports the runs that finished; the
     lanes never drain between queues, only at the end of all the work. There, once the
-    queue is empty and a device's runs in flight fit into `drain_lanes(lanes)` lanes
-    (an eighth), they move into a pool of that size: as soon as its program is
-    loaded, got by a helper thread while the pool drains, where it is in the program
-    cache; else compiled after `DRAIN_AFTER_S` of draining. The last
+    queue is empty and a device's runs in flight fit into the first of
+    `drain_lanes(lanes)` (half the lanes), they move into the smallest of those pools
+    they fit into (half or an eighth): as soon as the programs are loaded, got by a
+    helper thread while the pool drains, where they are in the program cache; else
+    compiling that one after `DRAIN_AFTER_S` of draining; then the same into the
+    eighth. The last
     long runs no longer pay for a pool of idle lanes (a run's bits do not depend on
     the lane count from 16 lanes up; `stats.shrinks`). (A `shard_map`
     over the devices would be the one-program way, but optimistix's root finder does
@@ -272,14 +279,18 @@ class PoolRunner:
                 stats.programs_compiled += 1 - loaded
         return adv
 
-    def _prepare_drain(self, pool, q, n, it, dev, stats, small):
-        """What a shrink into `small` lanes needs, got ahead of it (in a helper thread,
-        while the pool drains): the lane layout and the small pool's program."""
+    def _prepare_drain(self, pool, q, n, it, dev, stats, sizes):
+        """What the shrinks into the lane counts `sizes` need, got ahead of them (in a
+        helper thread, while the pool drains): the lane layout, and each small pool's
+        program (`{lanes: program}`)."""
         self._layout(q)
-        example = engine.Pool(
-            {g: jax.device_put(np.zeros((m.shape[0], small), m.dtype), dev)
-             for g, m in pool.packed.items()}, pool.stats)
-        return self._drain_program(example, q, n, it, dev, stats, small)
+        programs = {}
+        for small in sizes:
+            example = engine.Pool(
+                {g: jax.device_put(np.zeros((m.shape[0], small), m.dtype), dev)
+                 for g, m in pool.packed.items()}, pool.stats)
+            programs[small] = self._drain_program(example, q, n, it, dev, stats, small)
+        return programs
 
     def _shrink(self, pool, q, n, it, dev, stats, small, adv=None):
         """`(pool, advance)`: the runs in flight of `pool` (at most `small`) moved into
@@ -343,9 +354,9 @@ class PoolRunner:
                 with lock:
                     stats.jit_s = max(stats.jit_s, time.perf_counter() - t)
                 compiled.wait()
-                local, in_flight, prep, ready = [], 0, None, False
+                local, in_flight, prep, at_hand = [], 0, None, None
                 lanes, lane_its, its0 = self.lanes, 0, 0  # (lane-iterations so far)
-                small, dry_since = drain_lanes(self.lanes), None
+                sizes, dry_since = list(drain_lanes(self.lanes)), None
                 while not stop.is_set():
                     with lock:
                         own.extend(local[::-1])  # (popped again in the same order)
@@ -357,51 +368,58 @@ class PoolRunner:
                         more = any(pending)
                     if not local and in_flight == 0:
                         break
-                    if not local and not more and small is not None:
+                    if not local and not more and sizes:
                         # the queue is empty: the pool drains. Its runs move into a
-                        # pool of `small` lanes (a run's bits do not depend on it)
-                        # once they fit: as soon as the small pool's program is
-                        # loaded (where it is at hand, it is got in a helper thread
-                        # after DRAIN_PREPARE_S of draining), else (compiled here)
-                        # after DRAIN_AFTER_S
+                        # pool of fewer lanes (a run's bits do not depend on it), the
+                        # fewest of `sizes` they fit into whose program is at hand
+                        # (got in a helper thread after DRAIN_PREPARE_S of draining,
+                        # where it is in this process or the program cache), or after
+                        # DRAIN_AFTER_S the fewest they fit into (compiled here if
+                        # need be); and then again, while fewer lanes are left
                         now = time.perf_counter()
                         if dry_since is None:
                             dry_since = now
-                            ready = self._drain_ready(pool, q, n, it, dev, small)
-                        if (ready and prep is None
+                        if at_hand is None:  # (the sizes got without compiling)
+                            at_hand = tuple(m for m in sizes if self._drain_ready(
+                                pool, q, n, it, dev, m))
+                        if (at_hand and prep is None
                                 and now - dry_since >= DRAIN_PREPARE_S):
-                            if self._in_memory(q, dev, small):  # (nothing to wait for)
-                                prep = concurrent.futures.Future()
+                            if all(self._in_memory(q, dev, m) for m in at_hand):
+                                prep = concurrent.futures.Future()  # (no wait)
                                 try:
                                     prep.set_result(self._prepare_drain(
-                                        pool, q, n, it, dev, stats, small))
+                                        pool, q, n, it, dev, stats, at_hand))
                                 except Exception as e:  # noqa: BLE001 (no shrink)
                                     prep.set_exception(e)
                             else:
-                                helper = concurrent.futures.ThreadPoolExecutor(
+                                helper = helper or concurrent.futures.ThreadPoolExecutor(
                                     1, thread_name_prefix="ultmodel-drain")
                                 prep = helper.submit(self._prepare_drain, pool, q, n,
-                                                     it, dev, stats, small)
+                                                     it, dev, stats, at_hand)
+                        fit = [m for m in sizes if in_flight <= m]
                         if (prep is not None and prep.done()
                                 and prep.exception() is not None):
-                            small = None  # (the pool drains unshrunk: no result lost)
-                        elif in_flight <= small and (
-                                prep.done() if prep is not None
-                                else not ready and now - dry_since >= DRAIN_AFTER_S):
-                            t0 = time.perf_counter()
-                            pool, adv = self._shrink(
-                                pool, q, n, it, dev, stats, small,
-                                None if prep is None else prep.result())
-                            with lock:
-                                stats.drain_jit_s = max(stats.drain_jit_s,
-                                                        time.perf_counter() - t0)
-                                stats.shrinks += 1
-                            lane_its += (int(pool.stats.iterations) - its0) * lanes
-                            lanes, its0, small = small, int(pool.stats.iterations), None
+                            sizes = []  # (the pool drains unshrunk: no result lost)
+                        elif fit and (prep is None or prep.done()):
+                            got = {} if prep is None else prep.result()
+                            small = (min(fit) if now - dry_since >= DRAIN_AFTER_S
+                                     else min((m for m in fit if m in got), default=0))
+                            if small:
+                                t0 = time.perf_counter()
+                                pool, adv = self._shrink(pool, q, n, it, dev, stats,
+                                                         small, got.get(small))
+                                with lock:
+                                    stats.drain_jit_s = max(stats.drain_jit_s,
+                                                            time.perf_counter() - t0)
+                                    stats.shrinks += 1
+                                lane_its += (int(pool.stats.iterations) - its0) * lanes
+                                lanes, its0 = small, int(pool.stats.iterations)
+                                sizes = [m for m in sizes if m < small]
+                                prep, at_hand = None, None  # (for the sizes left)
                     q = build_queue(local)
                     q = eqx.tree_at(lambda a: a.more, q, jnp.asarray(more))
                     # (shorter calls while the pool drains, so that it shrinks soon)
-                    its = it if dry_since is None or small is None else it_dry
+                    its = it if dry_since is None or not sizes else it_dry
                     pool, fin = adv(pool, jax.device_put(q, dev), n, its)
                     fin = jax.tree_util.tree_map(np.asarray, fin)
                     local = local[int(fin.taken):]
