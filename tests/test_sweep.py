@@ -93,12 +93,11 @@ def test_default_sweep_tracks_the_scipy_reference_and_simulate(small):
     ds, stats = small
     assert ds.attrs["solver_solver"] == "Dopri8" == type(DEFAULT_OPTS.solver).__name__
     assert 0 < stats.lane_efficiency <= 1
-    # lanes that advanced, waited for the event path, or had no cell: the first two
-    # are counted, and cells do wait (an event crossed in 1-4 % of the lane-steps)
-    assert 0 < stats.waiting_lane_iterations
-    used = stats.busy_lane_iterations + stats.waiting_lane_iterations
-    assert used <= stats.lane_iterations
-    assert stats.as_dict()["waiting_fraction"] == stats.waiting_fraction < 1
+    # with 4 lanes per device no lane waits for the event path: it runs once a
+    # quarter of the running lanes waits (`engine.EVENT_SHARE`), here one (the
+    # counting of waiting lanes: `test_a_drained_pool_moves_into_fewer_lanes...`)
+    assert stats.waiting_lane_iterations == 0 == stats.waiting_fraction
+    assert stats.busy_lane_iterations <= stats.lane_iterations
     rp = RefParams(c=3800.0, xd_c_des=2.5, l0_des=0.05)
     worst = 0.0
     for i, j, x0 in _grid_starts(ds):
@@ -498,6 +497,13 @@ def test_a_drained_pool_moves_into_fewer_lanes_with_the_same_bits(monkeypatch):
     for name in ("DRAIN_AFTER_S", "DRAIN_PREPARE_S"):  # never
         monkeypatch.setattr(runner, name, float("inf"))
     plain, st0 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)
+    # lanes that advanced, waited for the event path, or had no cell: the first two
+    # are counted, and cells do wait (an event crossed in 1-4 % of the lane-steps;
+    # up to 35 lanes run, so the event path waits for 9 of them, or the batch)
+    assert 0 < st0.waiting_lane_iterations
+    used = st0.busy_lane_iterations + st0.waiting_lane_iterations
+    assert used <= st0.lane_iterations
+    assert st0.as_dict()["waiting_fraction"] == st0.waiting_fraction < 1
     for name in ("DRAIN_AFTER_S", "DRAIN_PREPARE_S"):  # at once
         monkeypatch.setattr(runner, name, 0.0)
     shrunk, st1 = steps_to_fall(axes, p, S, n_steps=30, lanes=64)

@@ -708,9 +708,10 @@ def _put_packed(packed, idx, sub):
 # The event path runs once this share of the running lanes waits (a quarter), or the
 # batch (`default_event_slots`), whichever is fewer. With 1 (every running lane, the
 # rule before 2026-12-25) the lanes wait longer as a pool empties: on the benchmark's
-# full preset 4.2-4.7 % of the lane-iterations waited, 2.6-2.7 % with a quarter, in
-# the same time (`sweeps/sweep_end_ab.py`; docs/benchmarks.md "The end of a sweep"). It
-# changes when a lane's event is handled, never its arithmetic (the same bits).
+# full preset 4.2-4.7 % of the lane-iterations waited, 2.6-2.7 % with a quarter, at
+# 1.034 of the run time alone and 0.995 with the two-step drain (`runner.DRAIN_DIVISORS`;
+# `sweeps/sweep_end_ab.py`, docs/benchmarks.md "The end of a sweep"). It changes when
+# a lane's event is handled, never its arithmetic (the same bits).
 EVENT_SHARE = 4
 
 
