@@ -169,18 +169,20 @@ def main(argv=None):
     newton_s = time.perf_counter() - t
     axes = basin_axes(n_axis, args.half_width)
     opts = solver_options(args.solver, args.rtol, args.atol)
-    if args.prime:
+
+    def sweep(progress):
+        return steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
+                             n_steps=n_steps, lanes=lanes, progress=progress, opts=opts)
+
+    if args.prime:  # (the same sweep, so that it gets the same programs)
         from ultmodel_jax import runner
 
         after, runner.DRAIN_AFTER_S = runner.DRAIN_AFTER_S, 0.0
         try:
-            steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
-                          n_steps=n_steps, lanes=lanes, progress=False, opts=opts)
+            sweep(False)
         finally:
             runner.DRAIN_AFTER_S = after
-    ds, st = steps_to_fall(axes, p, s, state=x_star, phi_d0=float(phi_star),
-                           n_steps=n_steps, lanes=lanes, progress=not args.json,
-                           opts=opts)
+    ds, st = sweep(not args.json)
     sf = ds.steps_to_fall.values
     survivors = float(np.mean(sf >= n_steps))
 
